@@ -14,6 +14,7 @@ so without changing kind.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from operator import itemgetter
 from typing import Annotated, Any
@@ -23,6 +24,18 @@ from pydantic import GetCoreSchemaHandler
 from pydantic_core import core_schema
 
 Dim = int | str
+
+
+def all_finite(values: np.ndarray) -> bool:
+    """Whether a float array holds no NaN or infinity.
+
+    x . x is finite iff every x_i is, unless it overflows (|x_i| > ~1e154 in
+    float64, ~1e19 in float32, far outside any physical quantity here): only
+    then look element by element. One BLAS dot: a third of the cost of
+    ``np.isfinite(x).all()``, and it stays silent on NaN and infinity.
+    """
+    flat = values.reshape(-1)
+    return math.isfinite(np.dot(flat, flat)) or bool(np.isfinite(flat).all())
 
 
 @dataclass(frozen=True)
@@ -53,11 +66,8 @@ class ArraySpec:
         shape = value.shape
         if len(shape) != len(self.shape) or self.fixed_of(shape) != self.fixed_sizes:
             raise ValueError(f"shape {shape}, expected {self.describe_shape()}")
-        # A sum is finite iff every term is, unless it overflows: then look
-        # element by element (one reduction instead of two).
-        if self.is_float and value.size:
-            if not np.isfinite(value.sum()) and not np.isfinite(value).all():
-                raise ValueError("contains NaN or infinity")
+        if self.is_float and not all_finite(value):
+            raise ValueError("contains NaN or infinity")
         return value
 
     def _convert(self, value: Any, wire: bool) -> np.ndarray:

@@ -1,114 +1,231 @@
 """msgpack codec of the wire contract; the only code that touches bytes.
 
-A message travels as a msgpack map of its fields. A numpy array travels as a
-msgpack extension (type ``ARRAY_EXT``) whose data is
+A message travels as one msgpack map: its header and scalar fields as msgpack
+values, and all of its numpy arrays together in one msgpack extension of type
+``ARRAY_BLOCK_EXT`` under the key ``"_arrays"``, whose data is
 
-    u8 dtype code | u8 ndim | ndim x u32 little-endian shape | raw little-endian bytes
+    u32 little-endian table size | table | zero padding to a multiple of 8 | data
 
-so arrays are never lists of floats, and decoding is a zero-copy
-``np.frombuffer`` (decoded arrays are read-only views of the payload).
+where the table is a msgpack array of ``[name, dtype code, shape]`` entries
+and the data is the raw little-endian bytes of every array, in table order.
+The encoder orders the arrays by item size (largest first), then dtype, so
+every array is aligned to its item size and the float arrays of one dtype
+are one contiguous run whose finiteness is one reduction. Decoding is a
+zero-copy view per array (decoded arrays are read-only views of the
+payload); a table seen before is parsed and checked once
+(:class:`Layout` is memoised by its bytes), which is what makes steady
+traffic cheap.
 
-Decoding checks, in order: payload size, msgpack well-formedness, the schema
-name and major version, then the message model (field types, array dtypes and
-shapes, cross-field dimensions, finiteness). Every failure raises
-:class:`DecodeError` with a stable ``reason`` (a counter key) and a message that
-says exactly what was wrong.
+Decoding checks, in order: payload size, msgpack well-formedness, the array
+table against the bytes, the schema name and major version, then the message
+model (field types, array dtypes and shapes, cross-field dimensions,
+finiteness). Every failure raises :class:`DecodeError` with a stable
+``reason`` (a counter key) and a message that says exactly what was wrong.
 """
 
 from __future__ import annotations
 
-import struct
+import math
+from itertools import repeat
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
 import pydantic
 
+from schemas.arrays import all_finite
 from schemas.errors import DecodeError, EncodeError
 
-ARRAY_EXT = 1
+ARRAY_BLOCK_EXT = 2
+ARRAYS_KEY = "_arrays"  # no pydantic field can have this name
 MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+MAX_NDIM = 8
 M = TypeVar("M", bound=pydantic.BaseModel)
 
 # Wire dtype codes; the order is part of the contract (append only).
-_DTYPES: tuple[np.dtype, ...] = tuple(
+DTYPES: tuple[np.dtype, ...] = tuple(
     np.dtype(code)
     for code in ("<f8", "<f4", "<i8", "<i4", "<i2", "<u1", "|b1", "<u8", "<u4", "<u2", "<i1")
 )
-_CODE_OF = {dt.str: i for i, dt in enumerate(_DTYPES)}
-_HEADS = tuple(struct.Struct(f"<BB{n}I") for n in range(9))
-_MAX_NDIM = len(_HEADS) - 1
-_EXT_TYPE = bytes((ARRAY_EXT,))
+_CODE_OF = {dt: i for i, dt in enumerate(DTYPES)}  # native-order dtypes hash alike
+_ORDER = {dt: (-dt.itemsize, i) for i, dt in enumerate(DTYPES)}  # block order: large items first
+_ARRAYS_KEY_PACKED = msgpack.packb(ARRAYS_KEY, use_bin_type=True)
 
 
-def _array_parts(array: np.ndarray) -> tuple[bytes, Any]:
-    """The ext data of one array as (dtype code + ndim + shape, raw bytes buffer)."""
-    code = _CODE_OF.get(array.dtype.str)
-    if code is None:
-        if array.dtype.byteorder == ">":
-            return _array_parts(array.astype(array.dtype.newbyteorder("<")))
-        raise EncodeError(f"arrays of dtype {array.dtype} cannot travel on the wire")
-    shape = array.shape
-    if len(shape) > _MAX_NDIM:
-        raise EncodeError(f"arrays of more than {_MAX_NDIM} dimensions cannot travel ({len(shape)})")
-    head = _HEADS[len(shape)].pack(code, len(shape), *shape)
-    # A C-contiguous array is handed over as its buffer (copied once, by the
-    # final join); anything else is made C order by tobytes().
-    raw = array.data if array.flags.c_contiguous else array.tobytes()
-    return head, raw
+class Layout:
+    """The parsed, size-checked table of one array block.
+
+    ``names[i]`` is an array of ``dtypes[i]`` and ``shapes[i]`` that starts
+    ``offsets[i]`` bytes into the block (the ext data, table included);
+    ``float_runs`` are ``(shape, dtype, offset)`` views spanning consecutive
+    float arrays of one dtype (one finiteness reduction each); ``size`` is the
+    size the block must have.
+    """
+
+    __slots__ = ("names", "dtypes", "shapes", "offsets", "float_runs", "size", "data_bytes")
+
+    def __init__(self, table_bytes: bytes) -> None:
+        try:
+            table = msgpack.unpackb(table_bytes, raw=False, use_list=True)
+        except Exception as exc:
+            raise DecodeError("malformed", f"array table is not msgpack ({type(exc).__name__})") from None
+        if not isinstance(table, list):
+            raise DecodeError("malformed", "array table is not a list")
+        names: list[str] = []
+        dtypes: list[np.dtype] = []
+        shapes: list[tuple[int, ...]] = []
+        offsets: list[int] = []
+        runs: list[list] = []  # [dtype, start, count]
+        offset = base = _aligned(4 + len(table_bytes))
+        for entry in table:
+            if not (isinstance(entry, list) and len(entry) == 3 and isinstance(entry[0], str)
+                    and type(entry[1]) is int and isinstance(entry[2], list)):
+                raise DecodeError("malformed", f"array table entry {entry!r} is not [name, dtype code, shape]")
+            name, code, shape = entry
+            if name in names:
+                raise DecodeError("malformed", f"array {name!r} appears twice in the array table")
+            if not 0 <= code < len(DTYPES):
+                raise DecodeError("bad_dtype", f"array {name!r} has unknown dtype code {code}")
+            if len(shape) > MAX_NDIM or not all(type(n) is int and 0 <= n < 2**32 for n in shape):
+                raise DecodeError("bad_shape", f"array {name!r} has shape {shape} (at most {MAX_NDIM} sizes >= 0)")
+            dtype = DTYPES[code]
+            count = math.prod(shape)
+            if dtype.kind == "f":
+                if runs and runs[-1][0] == dtype and runs[-1][1] + runs[-1][2] * dtype.itemsize == offset:
+                    runs[-1][2] += count
+                else:
+                    runs.append([dtype, offset, count])
+            names.append(name)
+            dtypes.append(dtype)
+            shapes.append(tuple(shape))
+            offsets.append(offset)
+            offset += count * dtype.itemsize
+        self.names = tuple(names)
+        self.dtypes = tuple(dtypes)
+        self.shapes = tuple(shapes)
+        self.offsets = tuple(offsets)
+        self.float_runs = tuple(((count,), dtype, start) for dtype, start, count in runs if count)
+        self.size = offset
+        self.data_bytes = offset - base
 
 
-def _array_data(array: np.ndarray) -> bytes:
-    """The ext data of one array: dtype code, ndim, shape, raw bytes."""
-    head, raw = _array_parts(array)
-    return head + bytes(raw)
+class ArrayBlock:
+    """The decoded arrays of one message: ``arrays`` by name, all views of
+    the payload, their ``layout``, and whether every float in them is finite."""
+
+    __slots__ = ("arrays", "layout", "finite")
+
+    def __init__(self, arrays: dict[str, np.ndarray], layout: Layout, finite: bool) -> None:
+        self.arrays = arrays
+        self.layout = layout
+        self.finite = finite
+
+
+_LAYOUTS: dict[bytes, Layout] = {}  # table bytes -> parsed layout (memo)
+_MAX_LAYOUTS = 512  # per memo; a full memo is cleared (layouts change with the number of people)
+
+
+def _layout_of(table: bytes) -> Layout:
+    layout = _LAYOUTS.get(table)
+    if layout is None:
+        layout = Layout(table)
+        if len(_LAYOUTS) >= _MAX_LAYOUTS:
+            _LAYOUTS.clear()
+        _LAYOUTS[table] = layout
+    return layout
+
+
+def _unpack_block(code: int, data: bytes) -> ArrayBlock:
+    """msgpack ext hook: the array block as views of ``data``."""
+    if code != ARRAY_BLOCK_EXT:
+        raise DecodeError("malformed", f"unknown msgpack extension type {code}")
+    size = len(data)
+    table_size = int.from_bytes(data[:4], "little")
+    if size < 4 or _aligned(4 + table_size) > size:
+        raise DecodeError("malformed", "array block truncated inside its table")
+    layout = _layout_of(data[4 : 4 + table_size])
+    if size != layout.size:
+        raise DecodeError(
+            "bad_shape",
+            f"array block holds {size - layout.size + layout.data_bytes} bytes of data "
+            f"but its table describes {layout.data_bytes}",
+        )
+    view = np.ndarray
+    arrays = dict(zip(layout.names, map(view, layout.shapes, layout.dtypes, repeat(data), layout.offsets)))
+    finite = all(all_finite(view(shape, dtype, data, start)) for shape, dtype, start in layout.float_runs)
+    return ArrayBlock(arrays, layout, finite)
+
+
+class _BlockPlan:
+    """How to write the array block of one (names, dtypes, shapes) layout:
+    ``order`` lists the arrays' indices in block order, ``wire_dtypes`` the
+    little-endian dtype each travels as (in that order), and ``prefix`` is
+    everything before the data: the msgpack ext header, the table size, the
+    table and its padding."""
+
+    __slots__ = ("order", "wire_dtypes", "converts", "prefix")
+
+    def __init__(self, names: tuple[str, ...], dtypes: tuple[np.dtype, ...], shapes: tuple[tuple[int, ...], ...]):
+        wire_dtypes = []
+        for name, dtype, shape in zip(names, dtypes, shapes):
+            wire = dtype.newbyteorder("<") if dtype.byteorder == ">" else dtype
+            if wire not in _ORDER:
+                raise EncodeError(f"{name}: arrays of dtype {dtype} cannot travel on the wire")
+            if len(shape) > MAX_NDIM:
+                raise EncodeError(f"{name}: arrays of more than {MAX_NDIM} dimensions cannot travel ({len(shape)})")
+            wire_dtypes.append(wire)
+        # stable: arrays of one dtype stay in field order
+        self.order = tuple(sorted(range(len(names)), key=lambda i: _ORDER[wire_dtypes[i]]))
+        self.wire_dtypes = tuple(wire_dtypes[i] for i in self.order)
+        self.converts = any(dtypes[i] != wire_dtypes[i] for i in self.order)
+        table = msgpack.packb([[names[i], _CODE_OF[wire_dtypes[i]], shapes[i]] for i in self.order])
+        head = len(table).to_bytes(4, "little") + table
+        head += bytes(_aligned(len(head)) - len(head))
+        size = len(head) + sum(math.prod(shapes[i]) * wire_dtypes[i].itemsize for i in self.order)
+        self.prefix = _ext_prefix(size) + head
+
+
+_PLANS: dict[tuple, _BlockPlan] = {}  # (names, dtypes, shapes) -> plan (memo)
+
+
+def _array_block(names: list[str], arrays: list[np.ndarray]) -> list[Any]:
+    """The array block as buffers to join: the plan's prefix, then each
+    array's own buffer (copied once, by the final join)."""
+    key = (tuple(names), tuple([a.dtype for a in arrays]), tuple([a.shape for a in arrays]))
+    plan = _PLANS.get(key)
+    if plan is None:
+        plan = _BlockPlan(*key)
+        if len(_PLANS) >= _MAX_LAYOUTS:
+            _PLANS.clear()
+        _PLANS[key] = plan
+    ordered = [arrays[i] for i in plan.order]
+    if plan.converts or not all(a.flags.c_contiguous for a in ordered):
+        ordered = [np.ascontiguousarray(a, dtype) for a, dtype in zip(ordered, plan.wire_dtypes)]
+    return [plan.prefix, *ordered]
+
+
+def _aligned(size: int) -> int:
+    """``size`` rounded up to a multiple of 8."""
+    return (size + 7) & ~7
 
 
 def _ext_prefix(size: int) -> bytes:
-    """msgpack ext 8/16/32 header of an ARRAY_EXT of ``size`` data bytes."""
+    """msgpack ext 8/16/32 header of an ARRAY_BLOCK_EXT of ``size`` data bytes."""
     if size < 0x100:
-        return bytes((0xC7, size, ARRAY_EXT))
+        return bytes((0xC7, size, ARRAY_BLOCK_EXT))
     if size < 0x10000:
-        return b"\xc8" + size.to_bytes(2, "big") + _EXT_TYPE
-    return b"\xc9" + size.to_bytes(4, "big") + _EXT_TYPE
-
-
-def _unpack_array(code: int, data: bytes) -> np.ndarray:
-    size = len(data)
-    if code != ARRAY_EXT:
-        raise DecodeError("malformed", f"unknown msgpack extension type {code}")
-    if size < 2:
-        raise DecodeError("malformed", "array extension shorter than its header")
-    dtype_code, ndim = data[0], data[1]
-    if dtype_code >= len(_DTYPES):
-        raise DecodeError("bad_dtype", f"unknown array dtype code {dtype_code}")
-    if ndim > _MAX_NDIM:
-        raise DecodeError("bad_shape", f"array of {ndim} dimensions (at most {_MAX_NDIM})")
-    offset = 2 + 4 * ndim
-    if size < offset:
-        raise DecodeError("malformed", "array extension truncated inside its shape")
-    shape = _HEADS[ndim].unpack_from(data)[2:]
-    dtype = _DTYPES[dtype_code]
-    try:
-        array = np.frombuffer(data, dtype=dtype, offset=offset).reshape(shape)
-    except ValueError:
-        raise DecodeError(
-            "bad_shape", f"array of shape {shape} and dtype {dtype} does not match its {size - offset} bytes"
-        ) from None
-    return array
+        return b"\xc8" + size.to_bytes(2, "big") + bytes((ARRAY_BLOCK_EXT,))
+    return b"\xc9" + size.to_bytes(4, "big") + bytes((ARRAY_BLOCK_EXT,))
 
 
 def _default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
-        return msgpack.ExtType(ARRAY_EXT, _array_data(value))
+        raise EncodeError("numpy arrays travel only as top-level message fields")
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, pydantic.BaseModel):
         return dict(value.__dict__)
     raise EncodeError(f"cannot encode a value of type {type(value).__name__}")
-
-
-_KEYS: dict[str, bytes] = {}  # field name -> its packed msgpack string
 
 
 def _map_header(n: int) -> bytes:
@@ -117,15 +234,38 @@ def _map_header(n: int) -> bytes:
     return b"\xde" + n.to_bytes(2, "big")
 
 
-def encode(message: pydantic.BaseModel, **header: Any) -> bytes:
-    """Encode a message as one msgpack map; keyword arguments override
-    header fields (the publisher stamps ``source``, ``seq`` and ``send_ns``
-    this way without copying the message). The header always carries the
-    class's schema name and version.
+def encode_map(fields: dict[str, Any]) -> bytes:
+    """Encode a map of fields as a wire payload: top-level numpy arrays go
+    into the array block, everything else is a msgpack value. The building
+    block of :func:`encode`; tools and tests use it to write raw payloads.
+    Raises EncodeError when the result exceeds MAX_PAYLOAD_BYTES."""
+    scalars: dict[str, Any] = {}
+    names: list[str] = []
+    arrays: list[np.ndarray] = []
+    for name, value in fields.items():
+        if type(value) is np.ndarray:
+            names.append(name)
+            arrays.append(value)
+        else:
+            scalars[name] = value
+    packed = msgpack.packb(scalars, default=_default, use_bin_type=True)
+    if arrays:
+        skip = 1 if len(scalars) < 16 else 3  # packb's own map header
+        payload = b"".join(
+            [_map_header(len(scalars) + 1), packed[skip:], _ARRAYS_KEY_PACKED, *_array_block(names, arrays)]
+        )
+    else:
+        payload = packed
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise EncodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    return payload
 
-    Top-level arrays are written as msgpack ext entries directly (the hot
-    path); every other field goes through one ``msgpack.packb``.
-    Raises EncodeError when the result exceeds MAX_PAYLOAD_BYTES.
+
+def encode(message: pydantic.BaseModel, **header: Any) -> bytes:
+    """Encode a message; keyword arguments override header fields (the
+    publisher stamps ``source``, ``seq`` and ``send_ns`` this way without
+    copying the message). The header always carries the class's schema name
+    and version. Raises EncodeError when the result exceeds MAX_PAYLOAD_BYTES.
     """
     stamp = message.header  # type: ignore[attr-defined]
     head = {
@@ -137,33 +277,29 @@ def encode(message: pydantic.BaseModel, **header: Any) -> bytes:
         "send_ns": stamp.send_ns,
     }
     head.update(header)
-    scalars: dict[str, Any] = {"header": head}
-    arrays: list[bytes] = []
-    for name, value in message.__dict__.items():
-        if type(value) is np.ndarray:
-            head, raw = _array_parts(value)
-            key = _KEYS.get(name) or _KEYS.setdefault(name, msgpack.packb(name, use_bin_type=True))
-            arrays += (key, _ext_prefix(len(head) + value.nbytes), head, raw)
-        elif name != "header":
-            scalars[name] = value
-    packed = msgpack.packb(scalars, default=_default, use_bin_type=True)
-    skip = 1 if len(scalars) < 16 else 3  # packb's own map header
-    payload = b"".join((_map_header(len(scalars) + len(arrays) // 4), packed[skip:], *arrays))
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise EncodeError(f"{type(message).__name__} of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-    return payload
+    fields = dict(message.__dict__)
+    fields["header"] = head
+    try:
+        return encode_map(fields)
+    except EncodeError as exc:
+        raise EncodeError(f"{type(message).__name__}: {exc}") from None
 
 
 def peek_header(payload: bytes) -> dict[str, Any]:
-    """The raw decoded map of a payload, for tools that inspect unknown traffic."""
-    return _unpack(payload, MAX_PAYLOAD_BYTES)
+    """The raw decoded map of a payload, its arrays merged in (unvalidated),
+    for tools that inspect unknown traffic."""
+    data = _unpack(payload, MAX_PAYLOAD_BYTES)
+    block = data.pop(ARRAYS_KEY, None)
+    if isinstance(block, ArrayBlock):
+        data.update(block.arrays)
+    return data
 
 
 def _unpack(payload: bytes, max_bytes: int) -> dict[str, Any]:
     if len(payload) > max_bytes:
         raise DecodeError("oversized", f"payload of {len(payload)} bytes exceeds the limit of {max_bytes}")
     try:
-        data = msgpack.unpackb(payload, ext_hook=_unpack_array, raw=False, strict_map_key=True, use_list=True)
+        data = msgpack.unpackb(payload, ext_hook=_unpack_block, raw=False, strict_map_key=True, use_list=True)
     except DecodeError:
         raise
     except Exception as exc:  # msgpack raises several unrelated types on garbage

@@ -16,12 +16,14 @@ fields, which older readers ignore; a different major version is rejected.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
 from schemas.arrays import Array, ArraySpec
+from schemas.codec import ARRAYS_KEY, ArrayBlock, Layout
 from schemas.skeleton import NUM_JOINTS as J
 
 # int64 fields: a required stamp, or a counter that starts at 0.
@@ -57,11 +59,12 @@ class Message(BaseModel):
     model_config = ConfigDict(frozen=True, extra="ignore", allow_inf_nan=False, arbitrary_types_allowed=True)
 
     SCHEMA: ClassVar[str] = ""
-    VERSION: ClassVar[str] = "1.0"
+    VERSION: ClassVar[str] = "2.0"
     # Delivery class: perception (latest wins, may drop), command (reliable,
     # express, real-time priority), state (express, latest wins).
     QOS: ClassVar[QoS] = "perception"
     _SPECS: ClassVar[tuple[tuple[str, ArraySpec], ...]] = ()
+    _SPECS_NAMES: ClassVar[tuple[str, ...]] = ()
     _DIMS: ClassVar[tuple[tuple[str, int, str], ...]] = ()
 
     header: Header = Field(default_factory=Header)
@@ -73,6 +76,7 @@ class Message(BaseModel):
         for name, info in cls.model_fields.items():
             specs.extend((name, meta) for meta in info.metadata if isinstance(meta, ArraySpec))
         cls._SPECS = tuple(specs)
+        cls._SPECS_NAMES = tuple(name for name, _ in specs)
         cls._DIMS = tuple(
             (name, axis, dim)
             for name, spec in specs
@@ -83,26 +87,44 @@ class Message(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _check_arrays(cls, data: Any, info: ValidationInfo) -> Any:
-        """Every array field against its spec, then the shared dimensions."""
+        """Every array field against its spec, then the shared dimensions.
+
+        From the wire the arrays come as one :class:`ArrayBlock` whose
+        layout (dtypes, shapes, shared dimensions) is checked once per
+        distinct layout and whose floats were checked for finiteness as one
+        run per dtype by the codec; built in code, each array is checked.
+        """
         if not isinstance(data, dict):
             return data
         wire = bool(info.context and info.context.get("wire"))
         data = dict(data)
+        if wire:
+            block = data.pop(ARRAYS_KEY, None)
+            if block is None:
+                absent = cls._SPECS_NAMES
+            elif isinstance(block, ArrayBlock):
+                data.update(block.arrays)
+                problem, absent = _layout_check(cls, block.layout)
+                if problem:
+                    raise ValueError(problem)
+                if not block.finite:
+                    raise ValueError(_non_finite_field(cls, block.arrays))
+            else:
+                raise ValueError(f"{ARRAYS_KEY} is a {type(block).__name__}, not an array block")
+            for name in absent:  # array fields sent as something else
+                if name in data:
+                    raise ValueError(f"{name}: expected an array, got {type(data[name]).__name__}")
+            return data
         for name, spec in cls._SPECS:
             if name in data:
                 try:
                     data[name] = spec.check(data[name], wire)
                 except ValueError as exc:
                     raise ValueError(f"{name}: {exc}") from None
-        bound: dict[str, tuple[int, str]] = {}
-        for name, axis, dim in cls._DIMS:
-            value = data.get(name)
-            if type(value) is not np.ndarray:
-                continue  # missing: pydantic reports it
-            size = value.shape[axis]
-            first = bound.setdefault(dim, (size, name))
-            if first[0] != size:
-                raise ValueError(f"{name} has {dim}={size} on axis {axis} but {first[1]} has {dim}={first[0]}")
+        problem = _shared_dimension_problem(cls, {name: data[name].shape for name, _ in cls._SPECS
+                                                  if type(data.get(name)) is np.ndarray})
+        if problem:
+            raise ValueError(problem)
         return data
 
     def dim(self, name: str) -> int:
@@ -113,9 +135,67 @@ class Message(BaseModel):
         raise KeyError(f"{type(self).__name__} has no dimension {name!r}")
 
 
-def _check_index(values: np.ndarray, size: int, what: str, into: str) -> None:
-    if values.size and (values.min() < 0 or values.max() >= size):
-        raise ValueError(f"{what} must index {into} (0..{size - 1}), got values in [{values.min()}, {values.max()}]")
+def _shared_dimension_problem(cls: type[Message], shapes: dict[str, tuple[int, ...]]) -> str | None:
+    """What is wrong with the shared dimensions of these array shapes, or None."""
+    bound: dict[str, tuple[int, str]] = {}
+    for name, axis, dim in cls._DIMS:
+        shape = shapes.get(name)
+        if shape is None:
+            continue  # missing: pydantic reports it
+        size = shape[axis]
+        first = bound.setdefault(dim, (size, name))
+        if first[0] != size:
+            return f"{name} has {dim}={size} on axis {axis} but {first[1]} has {dim}={first[0]}"
+    return None
+
+
+@functools.lru_cache(maxsize=1024)
+def _layout_check(cls: type[Message], layout: Layout) -> tuple[str | None, tuple[str, ...]]:
+    """What is wrong with a wire layout for this message class (or None),
+    and the class's array fields the layout lacks.
+
+    A function of (class, layout) only, so it is memoised: steady traffic
+    (the same people and views frame after frame) pays for it once.
+    """
+    shapes: dict[str, tuple[int, ...]] = {}
+    index = {name: i for i, name in enumerate(layout.names)}
+    absent = tuple(name for name, _ in cls._SPECS if name not in index)
+    for name, spec in cls._SPECS:
+        i = index.get(name)
+        if i is None:
+            continue  # missing: pydantic reports it
+        dtype, shape = layout.dtypes[i], layout.shapes[i]
+        if dtype != spec.dtype:
+            return f"{name}: dtype {dtype}, expected {spec.dtype}", absent
+        if len(shape) != len(spec.shape) or spec.fixed_of(shape) != spec.fixed_sizes:
+            return f"{name}: shape {shape}, expected {spec.describe_shape()}", absent
+        shapes[name] = shape
+    return _shared_dimension_problem(cls, shapes), absent
+
+
+def _non_finite_field(cls: type[Message], arrays: dict[str, np.ndarray]) -> str:
+    """The error naming the first float field with a NaN or infinity."""
+    for name, spec in cls._SPECS:
+        value = arrays.get(name)
+        if spec.is_float and value is not None and not np.isfinite(value).all():
+            return f"{name}: contains NaN or infinity"
+    return "an array outside this schema contains NaN or infinity"
+
+
+def _check_index(values: np.ndarray, sizes: tuple[int, ...], what: str, into: tuple[str, ...]) -> None:
+    """Column ``j`` of the int32 ``values (n, len(sizes))`` must index 0..sizes[j]-1.
+
+    Viewed as uint32 a negative index is >= 2**31, so one column-wise max
+    finds both kinds of bad index.
+    """
+    if not values.size:
+        return
+    high = np.maximum.reduce(values.view(np.uint32), axis=0)
+    for j, (size, name) in enumerate(zip(sizes, into)):
+        if high[j] >= size:
+            column = values[:, j]
+            raise ValueError(f"{what}[:, {j}] must index {name} (0..{size - 1}), "
+                             f"got values in [{column.min()}, {column.max()}]")
 
 
 class NodeDetections(Message):
@@ -167,8 +247,7 @@ class NodeDetections(Message):
             raise ValueError(
                 f"camera_capture_ns has {self.camera_capture_ns.shape[0]} entries for {n_cameras} cameras"
             )
-        _check_index(self.view_index[:, 0], self.joints.shape[0], "view_index[:, 0]", "persons")
-        _check_index(self.view_index[:, 1], n_cameras, "view_index[:, 1]", "cameras")
+        _check_index(self.view_index, (self.joints.shape[0], n_cameras), "view_index", ("persons", "cameras"))
         return self
 
     @property

@@ -202,7 +202,8 @@ def malformed_payloads() -> list[bytes]:
                        wheel_speed=np.zeros(2), steering=np.zeros(2), commanded=np.zeros(4),
                        last_cmd_seq=0, last_cmd_capture_ns=0)
     out = [b"\x93garbage" * (k % 7 + 1) for k in range(150)]
-    out += [encode(cmd, source="cl", seq=10**6 + k, version="2.0") for k in range(20)]
+    next_major = f"{int(PlanCommand.VERSION.split('.')[0]) + 1}.0"
+    out += [encode(cmd, source="cl", seq=10**6 + k, version=next_major) for k in range(20)]
     out += [encode(state, source="cl", seq=k) for k in range(20)]
     out += [b"\x00" * (MAX_PAYLOAD_BYTES + 1)] * 2
     return out

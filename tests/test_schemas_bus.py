@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -17,7 +16,7 @@ import zenoh
 from bench.samples import node_detections
 from schemas import keys
 from schemas.bus import Bus, zenoh_config
-from schemas.codec import encode
+from schemas.codec import encode, encode_map, peek_header
 from schemas.config.zenoh import ZenohConfig
 from schemas.messages import NodeDetections
 from tests.conftest import REPO
@@ -57,18 +56,16 @@ def _garbage(rng: random.Random, valid: bytes) -> tuple[str, bytes]:
         return "malformed", bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64)))
     if kind == "truncated":
         return "truncated", valid[: rng.randint(1, len(valid) - 1)]
-    data = msgpack.unpackb(valid, raw=False, ext_hook=msgpack.ExtType)
+    data = peek_header(valid)
     if kind == "version":
         data["header"]["version"] = "9.0"
-        return "wrong_version", msgpack.packb(data)
+        return "wrong_version", encode_map(data)
     if kind == "schema":
         data["header"]["schema"] = "sapcope.Other"
-        return "wrong_schema", msgpack.packb(data)
+        return "wrong_schema", encode_map(data)
     if kind == "nan":
-        from schemas.codec import _array_data
-
-        data["pose"] = msgpack.ExtType(1, _array_data(np.full((2, 3), np.nan)))
-        return "invalid", msgpack.packb(data)
+        data["pose"] = np.full((2, 3), np.nan)
+        return "invalid", encode_map(data)
     return "oversized", b"\x80" * 70_000
 
 
