@@ -17,6 +17,14 @@ by a vanishing omega):
 
     A = T cos yaw - (omega T^2 / 2) sin yaw - (omega^2 T^3 / 6) cos yaw + O(omega^3)
     B = T sin yaw + (omega T^2 / 2) cos yaw - (omega^2 T^3 / 6) sin yaw + O(omega^3)
+
+Damped variant (a person coming to a stop; `ProcessNoise.speed_tau_s` = tau
+finite): speed and turn rate decay together, v(t) = v e^{-t/tau},
+omega(t) = omega e^{-t/tau}. The curvature omega/v stays constant, so the path
+is the same arc as the CVTR one, run for the arc length v T_e instead of v T:
+
+    T_e = tau (1 - e^{-T/tau})          (-> T as tau -> inf)
+    [x', y', yaw'] = CVTR step over T_e,  v' = v e^{-T/tau},  omega' = omega e^{-T/tau}
 """
 
 from __future__ import annotations
@@ -50,6 +58,9 @@ class ProcessNoise:
     accel_sigma: float
     yaw_accel_sigma: float
     lateral_sigma: float
+    # speed / turn-rate decay time constant (s) of the damped (stopping) model; inf = plain CVTR
+    speed_tau_s: float = float("inf")
+    # (fields may also be arrays broadcasting to a batch's leading axes: one model per row, imm.stack_noise)
 
 
 def _turn_terms(yaw: np.ndarray, w: np.ndarray, T: np.ndarray):
@@ -75,22 +86,10 @@ def _turn_terms(yaw: np.ndarray, w: np.ndarray, T: np.ndarray):
     return A, B, dA, dB
 
 
-def cvtr_step(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
-    """Propagate states `x (..., 5)` by `dt` seconds (scalar or `(...)`)."""
-    x = np.asarray(x, dtype=float)
-    T = np.broadcast_to(np.asarray(dt, dtype=float), x.shape[:-1])
-    yaw, v, w = x[..., IYAW], x[..., IV], x[..., IW]
-    A, B, _, _ = _turn_terms(yaw, w, T)
-    out = x.copy()
-    out[..., IX] = x[..., IX] + v * A
-    out[..., IY] = x[..., IY] + v * B
-    out[..., IYAW] = wrap_angle(yaw + w * T)
-    return out
+def cvtr_step_and_jacobian(x: np.ndarray, dt: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """`cvtr_step` and `cvtr_jacobian` of `x (..., 5)` together (one evaluation of A, B): (..., 5), (..., 5, 5).
 
-
-def cvtr_jacobian(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
-    """Analytic Jacobian `F = d cvtr_step / d x`, shape `(..., 5, 5)`.
-
+    x' = x + v A, y' = y + v B, yaw' = yaw + omega T;
     dx'/dyaw = -v B, dx'/dv = A, dx'/domega = v dA/domega
     dy'/dyaw =  v A, dy'/dv = B, dy'/domega = v dB/domega
     dyaw'/domega = T
@@ -99,6 +98,10 @@ def cvtr_jacobian(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
     T = np.broadcast_to(np.asarray(dt, dtype=float), x.shape[:-1])
     yaw, v, w = x[..., IYAW], x[..., IV], x[..., IW]
     A, B, dA, dB = _turn_terms(yaw, w, T)
+    out = x.copy()
+    out[..., IX] = x[..., IX] + v * A
+    out[..., IY] = x[..., IY] + v * B
+    out[..., IYAW] = wrap_angle(yaw + w * T)
     F = np.broadcast_to(np.eye(STATE_DIM), x.shape[:-1] + (STATE_DIM, STATE_DIM)).copy()
     F[..., IX, IYAW] = -v * B
     F[..., IX, IV] = A
@@ -107,7 +110,17 @@ def cvtr_jacobian(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
     F[..., IY, IV] = B
     F[..., IY, IW] = v * dB
     F[..., IYAW, IW] = T
-    return F
+    return out, F
+
+
+def cvtr_step(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
+    """Propagate states `x (..., 5)` by `dt` seconds (scalar or `(...)`)."""
+    return cvtr_step_and_jacobian(x, dt)[0]
+
+
+def cvtr_jacobian(x: np.ndarray, dt: np.ndarray | float) -> np.ndarray:
+    """Analytic Jacobian `F = d cvtr_step / d x`, shape `(..., 5, 5)` (see `cvtr_step_and_jacobian`)."""
+    return cvtr_step_and_jacobian(x, dt)[1]
 
 
 def process_noise(x: np.ndarray, dt: np.ndarray | float, noise: ProcessNoise) -> np.ndarray:
@@ -144,10 +157,36 @@ def process_noise(x: np.ndarray, dt: np.ndarray | float, noise: ProcessNoise) ->
     return Q
 
 
+def damped_step(x: np.ndarray, dt: np.ndarray | float, tau) -> tuple[np.ndarray, np.ndarray]:
+    """The damped model's step (module docstring) and its Jacobian: x (..., 5) -> (..., 5), (..., 5, 5).
+
+    With g = e^{-T/tau} and T_e = tau (1 - g) (exact for either sign of T):
+        f(x) = [CVTR_{T_e}(x)[:3], v g, omega g],
+        F = rows 0..2 of the CVTR Jacobian over T_e, F[v, v] = F[omega, omega] = g.
+    """
+    T = np.broadcast_to(np.asarray(dt, dtype=float), np.shape(x)[:-1])
+    tau = np.broadcast_to(np.asarray(tau, dtype=float), T.shape)
+    fin = np.isfinite(tau)  # rows with tau = inf: plain CVTR (g = 1, T_e = T)
+    tau_s = np.where(fin, tau, 1.0)
+    g = np.where(fin, np.exp(-T / tau_s), 1.0)
+    Te = np.where(fin, tau_s * (1.0 - g), T)
+    x1, F = cvtr_step_and_jacobian(x, Te)
+    x1[..., IV] = np.asarray(x)[..., IV] * g
+    x1[..., IW] = np.asarray(x)[..., IW] * g
+    F[..., IV, IV] = g
+    F[..., IW, IW] = g
+    return x1, F
+
+
 def predict(x: np.ndarray, P: np.ndarray, dt: np.ndarray | float, noise: ProcessNoise):
-    """EKF prediction: x' = f(x, T), P' = F P F^T + Q. Works batched."""
-    F = cvtr_jacobian(x, dt)
-    x1 = cvtr_step(x, dt)
+    """EKF prediction: x' = f(x, T), P' = F P F^T + Q. Works batched.
+
+    f is the CVTR step, or the damped step if `noise.speed_tau_s` is finite.
+    """
+    if np.any(np.isfinite(noise.speed_tau_s)):
+        x1, F = damped_step(x, dt, noise.speed_tau_s)
+    else:
+        x1, F = cvtr_step_and_jacobian(x, dt)
     P1 = F @ P @ np.swapaxes(F, -1, -2) + process_noise(x, dt, noise)
     P1 = 0.5 * (P1 + np.swapaxes(P1, -1, -2))
     return x1, P1

@@ -1,10 +1,12 @@
-"""Interacting multiple model (IMM) filter over CVTR models of different process noise.
+"""Interacting multiple model (IMM) filter over CVTR models of different process noise (and dynamics).
 
 People mostly walk steadily (a low-noise CVTR model gives precise velocities,
 which is what extrapolation over the network delay needs) and now and then
 stop, turn or sidestep (a high-noise CVTR model follows that without losing
 the track). The IMM (Blom and Bar-Shalom 1988) runs both and weighs them by
-how well each explains the measurements. M models; arrays `xs (M, 5)`,
+how well each explains the measurements (the tracker adds, for people, a
+third model in which speed and turn rate decay: someone coming to a stop,
+`ekf.damped_step`). M models; arrays `xs (M, 5)`,
 `Ps (M, 5, 5)`, model probabilities `mu (M,)`.
 
 Model switching is a continuous-time Markov chain with rate matrix `Lam`
@@ -23,11 +25,34 @@ Yaw is an angle: means are taken of wrapped differences to a reference
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
 
 from central_layer import ekf
 
 _MU_FLOOR = 1e-4
+
+
+# Taylor order of the small-matrix exponential (truncation < 0.5^11 / 11! ~ 1e-11 after scaling).
+_EXPM_ORDER = 10
+
+
+def _expm_small(A: np.ndarray) -> np.ndarray:
+    """expm(A) of a small matrix (M, M) by scaling and squaring of the Taylor series.
+
+    expm(A) = (sum_{k<=n} (A / 2^s)^k / k!)^(2^s), with s such that ||A||_1 / 2^s <= 1/2.
+    (scipy's expm is exact too but costs milliseconds per call on a loaded machine;
+    this is a few dozen 3x3 products.)
+    """
+    norm = float(np.abs(A).sum(axis=0).max())
+    s = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
+    B = A / (2.0**s)
+    E = np.eye(A.shape[0])
+    term = np.eye(A.shape[0])
+    for k in range(1, _EXPM_ORDER + 1):
+        term = term @ B / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
 
 
 def transition_matrix(rates: np.ndarray, dt: float) -> np.ndarray:
@@ -35,6 +60,7 @@ def transition_matrix(rates: np.ndarray, dt: float) -> np.ndarray:
 
     Two models in closed form: with a = Lam_01, b = Lam_10, s = a + b,
     Pi = [[b + a e, a - a e], [b - b e, a + b e]] / s,  e = exp(-s |dt|).
+    More models: `_expm_small`.
     """
     rates = np.asarray(rates, float)
     T = abs(float(dt))
@@ -45,7 +71,7 @@ def transition_matrix(rates: np.ndarray, dt: float) -> np.ndarray:
             return np.eye(2)
         e = np.exp(-s * T)
         return np.array([[b + a * e, a - a * e], [b - b * e, a + b * e]]) / s
-    return expm(rates * T)
+    return _expm_small(rates * T)
 
 
 def _mean(xs: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -130,31 +156,61 @@ def combine_batch(xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray):
     return m, _spread_b(xs, Ps, mu, m)
 
 
+def _mix_b(xs: np.ndarray, Ps: np.ndarray, w: np.ndarray):
+    """Mixed initial conditions of every model at once: xs (K, M, 5), Ps (K, M, 5, 5),
+    w (K, M, M) with w[k, i, j] = mu_i|j -> x0 (K, M, 5), P0 (K, M, 5, 5).
+
+    x0_j = ref_j + sum_i w_ij wrap(x_i - ref_j) (yaw; ref_j the yaw of the heaviest i),
+    P0_j = sum_i w_ij (P_i + d_ij d_ij^T),  d_ij = x_i - x0_j (yaw wrapped).
+    """
+    K, M = xs.shape[:2]
+    k = np.arange(K)[:, None]
+    ref = xs[k, np.argmax(w, axis=1), ekf.IYAW]  # (K, M_j)
+    d = np.broadcast_to(xs[:, :, None, :], (K, M, M, 5)).copy()  # (K, i, j, 5)
+    d[..., ekf.IYAW] = ekf.wrap_angle(xs[:, :, None, ekf.IYAW] - ref[:, None, :])
+    x0 = np.einsum("kij,kijn->kjn", w, d)
+    x0[..., ekf.IYAW] = ekf.wrap_angle(x0[..., ekf.IYAW] + ref)
+    dd = xs[:, :, None, :] - x0[:, None, :, :]
+    dd[..., ekf.IYAW] = ekf.wrap_angle(dd[..., ekf.IYAW])
+    P0 = np.einsum("kij,kiab->kjab", w, Ps) + np.einsum("kij,kija,kijb->kjab", w, dd, dd)
+    return x0, 0.5 * (P0 + np.swapaxes(P0, -1, -2))
+
+
+def stack_noise(noises: list[ekf.ProcessNoise], K: int) -> ekf.ProcessNoise:
+    """One ProcessNoise of arrays (K * M,) for K tracks x M models (row k * M + j: model j)."""
+    def col(name):
+        return np.tile(np.array([getattr(n, name) for n in noises], float), K)
+
+    return ekf.ProcessNoise(col("accel_sigma"), col("yaw_accel_sigma"), col("lateral_sigma"), col("speed_tau_s"))
+
+
 def predict_batch(xs, Ps, mu, dt: float, noises: list[ekf.ProcessNoise], rates: np.ndarray):
-    """Batched `predict` for K tracks sharing dt and models: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M)."""
+    """Batched `predict` for K tracks sharing dt and models: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M).
+
+    All K x M mixed states are predicted in one batched EKF call.
+    """
     K, M = mu.shape
     Pi = transition_matrix(rates, dt)
     c = np.maximum(mu @ Pi, 1e-12)  # (K, M)
-    x1 = np.empty_like(xs)
-    P1 = np.empty_like(Ps)
-    for j in range(M):
-        w = mu * Pi[:, j][None, :] / c[:, j : j + 1]  # (K, M): mu_i|j
-        x0 = _mean_b(xs, w)
-        P0 = _spread_b(xs, Ps, w, x0)
-        x1[:, j], P1[:, j] = ekf.predict(x0, P0, dt, noises[j])
-    return x1, P1, c / c.sum(axis=1, keepdims=True)
+    w = mu[:, :, None] * Pi[None] / c[:, None, :]  # (K, i, j): mu_i|j
+    x0, P0 = _mix_b(xs, Ps, w)
+    x1, P1 = ekf.predict(x0.reshape(K * M, 5), P0.reshape(K * M, 5, 5), dt, stack_noise(noises, K))
+    return x1.reshape(K, M, 5), P1.reshape(K, M, 5, 5), c / c.sum(axis=1, keepdims=True)
 
 
 def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
-    """Batched `update` with [x, y, yaw] measurements z (K, 3), R (K, 3, 3) (see ekf.update_batch)."""
+    """Batched `update` with [x, y, yaw] measurements z (K, 3) or per model (K, M, 3), R (K, 3, 3)
+    (see ekf.update_batch). All K x M models in one batched EKF call.
+
+    Lambda_j ~ exp(-(nis_j + ln det S_j) / 2) (the common (2 pi)^(m/2) cancels), mu_j+ ~ Lambda_j c_j,
+    floored at _MU_FLOOR.
+    """
     K, M = c.shape
-    x1 = np.empty_like(xs)
-    P1 = np.empty_like(Ps)
-    logl = np.empty((K, M))
-    for j in range(M):
-        x1[:, j], P1[:, j], _, S, nis = ekf.update_batch(xs[:, j], Ps[:, j], z, R)
-        logl[:, j] = -0.5 * (nis + np.log(np.linalg.det(S)))
+    zz = np.broadcast_to(z[:, None, :] if z.ndim == 2 else z, (K, M, 3)).reshape(K * M, 3)
+    RR = np.broadcast_to(R[:, None], (K, M, 3, 3)).reshape(K * M, 3, 3)
+    x1, P1, _, S, nis = ekf.update_batch(xs.reshape(K * M, 5), Ps.reshape(K * M, 5, 5), zz.copy(), RR)
+    logl = (-0.5 * (nis + np.log(np.linalg.det(S)))).reshape(K, M)
     logl -= logl.max(axis=1, keepdims=True)
     mu = c * np.exp(logl)
     mu = np.maximum(mu / mu.sum(axis=1, keepdims=True), _MU_FLOOR)
-    return x1, P1, mu / mu.sum(axis=1, keepdims=True)
+    return x1.reshape(K, M, 5), P1.reshape(K, M, 5, 5), mu / mu.sum(axis=1, keepdims=True)

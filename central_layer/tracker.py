@@ -4,8 +4,10 @@ Pipeline for every instant of data (a *group*: frames of different nodes
 whose corrected capture stamps lie within `fusion_window_s`):
 
     cross-node association + multi-view fusion (fusion.fuse_frames)
-    -> predict every track to the group's capture time (IMM of two CVTR EKFs,
-       steady and manoeuvre, `imm.py` / `ekf.py`)
+    -> predict every track to the group's capture time (people: IMM of three
+       EKFs, steady CVTR, manoeuvre CVTR and stopping (speed and turn rate
+       decaying, `ekf.damped_step`); robot: steady and manoeuvre; `imm.py` /
+       `ekf.py`)
     -> gated Hungarian assignment tracks <-> measurements (per class: people, robot)
     -> EKF update (yaw only when its innovation passes the flip gate)
     -> births (tentative; none inside the gate of an existing track),
@@ -21,7 +23,9 @@ each processed group for `history_s`; a frame older than data already used
 rolls the track set back to the snapshot before the first affected group and
 re-filters every later group in capture order, so the result equals the one
 of in-order arrival. Outputs are extrapolated to the query time
-(`tracks_at(t)`).
+(`tracks_at(t)`) by the IMM prediction: the model-probability-weighted mix of
+the CVTR and the stopping extrapolations, so a person the data show slowing
+down is not carried on at walking speed through the delay and publish horizon.
 
 Time is an argument (float seconds, CL clock) everywhere; nothing here reads a clock.
 """
@@ -46,11 +50,20 @@ from schemas.config.tracking import TrackerConfig
 _PAIR_GAP_S = 0.25
 # Yaw variance that makes a [x, y, yaw] update a position-only one (rad^2).
 _NO_YAW_VAR = 1.0e8
+# People's third IMM model, "stopping": speed and turn rate decay with this time
+# constant (s; ekf.damped_step), process noise of the steady model. A stop of a
+# 1.2 m/s walker at 1.5 m/s^2 takes 0.8 s; the model predicts most of the
+# remaining distance, v tau, within a few tau.
+STOP_TAU_S = 0.2
+# Switching rates (1/s) into the stopping model (from steady and from manoeuvre)
+# and out of it (split evenly: restart steadily / as a manoeuvre). Measured on
+# `bench delay`: larger rates into it drag steady walkers' extrapolations back.
+STOP_RATES_HZ = (0.05, 1.0)
 
 
 @dataclass
 class Track:
-    """One tracked object: an IMM over CVTR models at the tracker's time.
+    """One tracked object: an IMM over CVTR (and, for people, stopping) models at the tracker's time.
 
     xs (M, 5) per-model states [x, y, yaw, v, omega], Ps (M, 5, 5), mu (M,)
     model probabilities; x (5,), P (5, 5) their combination (kept in step).
@@ -197,10 +210,12 @@ class Tracker:
             max_offset_s=cfg.clock_max_offset_s,
         )
         f = cfg.robot_maneuver_factor
+        steady = ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma)
         self._noise = {
             PERSON: [
-                ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma),
+                steady,
                 ekf.ProcessNoise(cfg.maneuver_accel_sigma, cfg.maneuver_yaw_accel_sigma, cfg.maneuver_lateral_sigma),
+                replace(steady, speed_tau_s=STOP_TAU_S),
             ],
             ROBOT: [
                 ekf.ProcessNoise(cfg.robot_accel_sigma, cfg.robot_yaw_accel_sigma, cfg.robot_lateral_sigma),
@@ -209,10 +224,17 @@ class Tracker:
                 ),
             ],
         }
-        # IMM switching rates (1/s): steady <-> manoeuvre
-        self._rates = np.array(
-            [[-cfg.maneuver_rate_hz, cfg.maneuver_rate_hz], [cfg.steady_rate_hz, -cfg.steady_rate_hz]]
-        )
+        # IMM switching rate matrices Lam (1/s, rows sum to 0). People, models [steady, manoeuvre, stopping]:
+        #   [[-a - s_in, a,        s_in ],
+        #    [ b,       -b - s_in, s_in ],
+        #    [ s_out/2,  s_out/2, -s_out]]
+        # a = maneuver_rate_hz, b = steady_rate_hz, (s_in, s_out) = STOP_RATES_HZ; robot: the 2x2 block of a, b.
+        a, b = cfg.maneuver_rate_hz, cfg.steady_rate_hz
+        s_in, s_out = STOP_RATES_HZ
+        self._rates = {
+            PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
+            ROBOT: np.array([[-a, a], [b, -b]]),
+        }
         self._pending: list[NodeFrame] = []
         self._entries: list[_Entry] = []  # sorted by key
         self._groups: list[tuple[float, float, tuple]] = []  # processed: (t_first, t_last, keys)
@@ -289,7 +311,7 @@ class Tracker:
                     np.stack([trs[k].mu for k in idx]),
                     dt,
                     self._noise[c],
-                    self._rates,
+                    self._rates[c],
                 )
                 Xo[idx], Po[idx] = imm.combine_batch(xs, Ps, mu)
         return TrackSet(
@@ -470,7 +492,7 @@ class Tracker:
                 np.stack([tr.mu for tr in trs]),
                 dt,
                 self._noise[c],
-                self._rates,
+                self._rates[c],
             )
             x, P = imm.combine_batch(xs, Ps, mu)
             for k, tr in enumerate(trs):
@@ -542,18 +564,23 @@ class Tracker:
             else:  # position only: no yaw innovation, no yaw information
                 z[n, 2] = tr.x[2]
                 R[n, 2, 2] = _NO_YAW_VAR
-        trs = [tr for tr, _ in pairs]
-        M = trs[0].mu.shape[0]
-        xs = np.stack([tr.xs for tr in trs]).reshape(N, M, 5)
-        Ps = np.stack([tr.Ps for tr in trs])
-        mu = np.stack([tr.mu for tr in trs])
-        # the yaw innovation of a position-only row is zero for the combined
-        # state; per model it is set to zero too
+        # no_yaw rows: the yaw innovation of a position-only row is zero for the
+        # combined state; per model it is set to zero too
         no_yaw = R[:, 2, 2] >= _NO_YAW_VAR
-        xs1, Ps1, mu1 = imm.update_batch(xs, Ps, mu, z, R) if not no_yaw.any() else self._update_mixed(xs, Ps, mu, z, R, no_yaw)
-        x, P = imm.combine_batch(xs1, Ps1, mu1)
-        for n, tr in enumerate(trs):
-            tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs1[n], Ps1[n], mu1[n], x[n], P[n]
+        trs = [tr for tr, _ in pairs]
+        # batched per model set (people and the robot run IMMs of different sizes)
+        for M in sorted({tr.mu.shape[0] for tr in trs}):
+            rows = [n for n, tr in enumerate(trs) if tr.mu.shape[0] == M]
+            xs = np.stack([trs[n].xs for n in rows])
+            Ps = np.stack([trs[n].Ps for n in rows])
+            mu = np.stack([trs[n].mu for n in rows])
+            zr, Rr, nyr = z[rows], R[rows], no_yaw[rows]
+            xs1, Ps1, mu1 = imm.update_batch(xs, Ps, mu, zr, Rr) if not nyr.any() else self._update_mixed(xs, Ps, mu, zr, Rr, nyr)
+            x, P = imm.combine_batch(xs1, Ps1, mu1)
+            for k, n in enumerate(rows):
+                tr = trs[n]
+                tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs1[k], Ps1[k], mu1[k], x[k], P[k]
+        for tr in trs:
             # canonical heading: a track clearly moving backwards has its yaw reversed
             if tr.x[3] < -2.0 * np.sqrt(tr.P[3, 3]) and tr.x[3] < -0.2:
                 self._flip(tr)
@@ -564,20 +591,13 @@ class Tracker:
 
     @staticmethod
     def _update_mixed(xs, Ps, mu, z, R, no_yaw):
-        """Batched update where rows flagged no_yaw get each model's own yaw as measurement (zero innovation)."""
-        K, M = mu.shape
-        x1 = np.empty_like(xs)
-        P1 = np.empty_like(Ps)
-        logl = np.empty((K, M))
-        for j in range(M):
-            zj = z.copy()
-            zj[no_yaw, 2] = xs[no_yaw, j, 2]
-            x1[:, j], P1[:, j], _, S, nis = ekf.update_batch(xs[:, j], Ps[:, j], zj, R)
-            logl[:, j] = -0.5 * (nis + np.log(np.linalg.det(S)))
-        logl -= logl.max(axis=1, keepdims=True)
-        mu1 = mu * np.exp(logl)
-        mu1 = np.maximum(mu1 / mu1.sum(axis=1, keepdims=True), imm._MU_FLOOR)
-        return x1, P1, mu1 / mu1.sum(axis=1, keepdims=True)
+        """Batched update where rows flagged no_yaw get each model's own yaw as measurement (zero innovation).
+
+        z (K, 3) -> per model zj (K, M, 3), zj[k, j, 2] = xs[k, j, yaw] where no_yaw[k].
+        """
+        zj = np.repeat(z[:, None, :], mu.shape[1], axis=1)
+        zj[no_yaw, :, 2] = xs[no_yaw, :, 2]
+        return imm.update_batch(xs, Ps, mu, zj, R)
 
     @staticmethod
     def _flip(tr: Track) -> None:

@@ -111,3 +111,72 @@ def test_imm_transition_matrix_and_probabilities():
     _, _, mu_near, _ = imm.update(xs, Ps, c, np.array([0.1, 0.0, 0.0]), np.diag([0.01, 0.01, 0.05]))
     assert mu_far[1] > c[1] > mu_near[1]
     assert mu_far[1] > 2 * mu_near[1]
+
+
+def _fd_damped(x, dt, tau, h=1e-6):
+    J = np.zeros((5, 5))
+    for i in range(5):
+        e = np.zeros(5)
+        e[i] = h
+        d = ekf.damped_step(x + e, dt, tau)[0] - ekf.damped_step(x - e, dt, tau)[0]
+        d[2] = ekf.wrap_angle(d[2])
+        J[:, i] = d / (2 * h)
+    return J
+
+
+@pytest.mark.parametrize("omega", [0.0, 0.3, -1.2])
+@pytest.mark.parametrize("dt", [0.05, 0.4])
+def test_damped_step_jacobian_and_limits(omega, dt):
+    x = np.array([1.0, -0.5, 0.7, 1.3, omega])
+    tau = 0.3
+    x1, F = ekf.damped_step(x, dt, tau)
+    assert np.allclose(F, _fd_damped(x, dt, tau), atol=2e-6, rtol=1e-5)
+    g = np.exp(-dt / tau)
+    assert x1[3] == pytest.approx(1.3 * g) and x1[4] == pytest.approx(omega * g)
+    # the same arc as CVTR, run for the arc length v tau (1 - g) instead of v dt
+    assert np.allclose(x1[:3], ekf.cvtr_step(x, tau * (1 - g))[:3])
+    # total distance ever travelled is v tau: a stopping person does not run on
+    far = ekf.damped_step(np.array([0.0, 0.0, 0.0, 1.3, 0.0]), 50.0, tau)[0]
+    assert far[0] == pytest.approx(1.3 * tau) and abs(far[3]) < 1e-12
+    # tau = inf is plain CVTR (also inside a batch mixing both kinds of rows)
+    X = np.stack([x, x])
+    Xb, Fb = ekf.damped_step(X, dt, np.array([np.inf, tau]))
+    assert np.allclose(Xb[0], ekf.cvtr_step(x, dt)) and np.allclose(Fb[0], ekf.cvtr_jacobian(x, dt))
+    assert np.allclose(Xb[1], x1) and np.allclose(Fb[1], F)
+
+
+def test_three_model_transition_matrix_matches_expm():
+    from scipy.linalg import expm
+
+    R = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
+    for T in (0.0, 0.01, 0.1, 0.37, 3.0, 40.0):
+        Pi = imm.transition_matrix(R, T)
+        assert np.allclose(Pi, expm(R * T), atol=1e-12)
+        assert np.allclose(Pi.sum(axis=1), 1.0)
+
+
+def test_batched_imm_predict_and_update_equal_the_per_track_forms():
+    # the vectorised forms (all K x M models in one EKF call) against the single-track reference
+    rng = np.random.default_rng(7)
+    noises = [
+        ekf.ProcessNoise(0.15, 0.2, 0.02),
+        ekf.ProcessNoise(1.5, 2.0, 0.3),
+        ekf.ProcessNoise(0.15, 0.2, 0.02, speed_tau_s=0.2),
+    ]
+    R = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
+    K, M = 4, 3
+    xs = np.column_stack([rng.normal(size=(K * M, 2)), rng.uniform(-3.1, 3.1, K * M), rng.uniform(0, 1.5, K * M),
+                          rng.normal(0, 0.3, K * M)]).reshape(K, M, 5)
+    xs[0, :, 2] = [3.1, -3.1, 3.05]  # headings across the wrap
+    A = rng.normal(size=(K, M, 5, 5)) * 0.1
+    Ps = A @ np.swapaxes(A, -1, -2) + 0.01 * np.eye(5)
+    mu = rng.dirichlet(np.ones(M), K)
+    xb, Pb, cb = imm.predict_batch(xs, Ps, mu, 0.1, noises, R)
+    z = np.column_stack([rng.normal(size=(K, 2)), rng.uniform(-3, 3, K)])
+    Rz = np.broadcast_to(np.diag([0.05**2, 0.05**2, 0.15**2]), (K, 3, 3))
+    xu, Pu, mu_u = imm.update_batch(xb, Pb, cb, z, Rz)
+    for k in range(K):
+        x1, P1, c1 = imm.predict(xs[k], Ps[k], mu[k], 0.1, noises, R)
+        assert np.allclose(xb[k], x1) and np.allclose(Pb[k], P1) and np.allclose(cb[k], c1)
+        x2, P2, mu2, _ = imm.update(x1, P1, c1, z[k], Rz[k])
+        assert np.allclose(xu[k], x2) and np.allclose(Pu[k], P2) and np.allclose(mu_u[k], mu2)

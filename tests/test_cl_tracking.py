@@ -187,3 +187,49 @@ def test_delay_aware_beats_baseline_under_delay():
     da = run_cl(frames, world, "delay_aware", cfg).row()
     bl = run_cl(frames, world, "baseline", cfg).row()
     assert da["de_m"] < bl["de_m"] and da["ae_deg"] < bl["ae_deg"]
+
+
+def _stopping_walk(t, v0=1.2, a=1.5, t_dec=4.0):
+    """Along-x position of a walker at v0 who decelerates at a from t_dec to a standstill."""
+    u = min(max(t - t_dec, 0.0), v0 / a)
+    return v0 * min(t, t_dec) + v0 * u - 0.5 * a * u * u
+
+
+def _stop_run(seed, delay_s=0.2, sigma=0.05):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for k in range(100):
+        t = 0.1 * k
+        xy = [_stopping_walk(t) + rng.normal(0, sigma), rng.normal(0, sigma)]
+        frames.append(_frame("isn1", t, xy, rng.normal(0, 0.1), sigma=sigma, arrival=t + 0.03 + delay_s))
+    cl = Tracker(TrackerConfig(estimate_clock_offsets=False))
+    order = sorted(frames, key=lambda f: f.arrival)
+    x_stop, t_stop = _stopping_walk(100.0), 4.0 + 1.2 / 1.5
+    i, t, over, after = 0, 0.0, [], []
+    while t <= 9.5:
+        while i < len(order) and order[i].arrival <= t:
+            cl.ingest(order[i])
+            i += 1
+        cl.step(t)
+        out = cl.tracks_at(t, confirmed_only=True)
+        if out.k and t >= t_stop:
+            over.append(out.state[0, 0] - x_stop)
+            if t <= t_stop + 1.5:
+                after.append(abs(out.state[0, 0] - x_stop))
+        t += 0.05
+    return max(over), float(np.mean(after))
+
+
+def test_stopping_person_is_not_extrapolated_through():
+    """A walker (1.2 m/s) stops at 1.5 m/s^2; data reach the CL 230 ms after capture.
+
+    Bounds asserted, over 6 noise seeds: the published track overshoots the stop point by
+    <= 0.29 m on average (constant speed over the 230 ms horizon alone would put it up to
+    ~0.28 m past it, plus the filter's lag in seeing the deceleration), and within the 1.5 s
+    after the stop it lies on average within 0.065 m of the standing person. Measured: 0.24 m
+    and 0.047 m with the stopping model in the IMM; 0.31 m and 0.088 m with only the two CVTR
+    models (both bounds then fail).
+    """
+    r = np.array([_stop_run(seed) for seed in range(6)])
+    assert r[:, 0].mean() <= 0.29
+    assert r[:, 1].mean() <= 0.065
