@@ -34,13 +34,17 @@ class Assignment:
 
 def mahalanobis_cost(pa: np.ndarray, Ca: np.ndarray, pb: np.ndarray, Cb: np.ndarray):
     """Pairwise d^2 (N, M) and log det S (N, M) for pa (N, 2), Ca (N, 2, 2), pb (M, 2), Cb (M, 2, 2)."""
-    diff = pa[:, None, :] - pb[None, :, :]  # (N, M, 2)
-    S = Ca[:, None] + Cb[None, :]  # (N, M, 2, 2)
-    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    Ca, Cb = np.asarray(Ca, float), np.asarray(Cb, float)
+    # S = Ca + Cb entry by entry as (N, M) planes
+    a = Ca[:, None, 0, 0] + Cb[None, :, 0, 0]
+    b = Ca[:, None, 0, 1] + Cb[None, :, 0, 1]
+    c = Ca[:, None, 1, 0] + Cb[None, :, 1, 0]
+    d = Ca[:, None, 1, 1] + Cb[None, :, 1, 1]
     det = a * d - b * c
     det = np.where(det > 1e-18, det, 1e-18)
     # S^-1 = [[d, -b], [-c, a]] / det
-    dx, dy = diff[..., 0], diff[..., 1]
+    dx = pa[:, None, 0] - pb[None, :, 0]  # (N, M)
+    dy = pa[:, None, 1] - pb[None, :, 1]
     d2 = (d * dx * dx - (b + c) * dx * dy + a * dy * dy) / det
     return d2, np.log(det)
 
@@ -54,9 +58,11 @@ def gated_assignment(cost: np.ndarray, admissible: np.ndarray) -> Assignment:
     rows, cols = linear_sum_assignment(c)
     ok = admissible[rows, cols]
     pairs = np.stack([rows[ok], cols[ok]], axis=1).astype(int)
-    um_r = np.setdiff1d(np.arange(n), pairs[:, 0])
-    um_c = np.setdiff1d(np.arange(m), pairs[:, 1])
-    return Assignment(pairs, um_r, um_c)
+    free_r = np.ones(n, bool)
+    free_r[pairs[:, 0]] = False
+    free_c = np.ones(m, bool)
+    free_c[pairs[:, 1]] = False
+    return Assignment(pairs, np.flatnonzero(free_r), np.flatnonzero(free_c))
 
 
 def associate(
@@ -75,7 +81,7 @@ def associate(
     if pa.shape[0] == 0 or pb.shape[0] == 0:
         return Assignment(np.zeros((0, 2), int), np.arange(pa.shape[0]), np.arange(pb.shape[0]))
     d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
-    dist = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
+    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])  # (N, M)
     admissible = (d2 <= gate_chi2) & (dist <= gate_m) & (np.asarray(cls_a)[:, None] == np.asarray(cls_b)[None, :])
     return gated_assignment(d2 + logdet, admissible)
 
@@ -99,29 +105,55 @@ def cluster_across_nodes(
     p = C sum C_i^-1 p_i.
     """
     clusters: list[list[tuple[int, int]]] = []
-    c_pos = np.zeros((0, 2))
-    c_cov = np.zeros((0, 2, 2))
-    c_cls = np.zeros(0, np.int64)
-    c_info = np.zeros((0, 2, 2))
-    c_infop = np.zeros((0, 2))
+    total = sum(int(np.shape(p)[0]) for p in positions)
+    # information form of every cluster (rows 0..nc-1 in use): sum C_i^-1 (., 2, 2), sum C_i^-1 p_i (., 2)
+    c_info = np.zeros((total, 2, 2))
+    c_infop = np.zeros((total, 2))
+    c_cls = np.zeros(total, np.int64)
+    nc = 0
+    c_pos = c_cov = None
     for k, (p, C, cl) in enumerate(zip(positions, covs, classes)):
         p = np.asarray(p, float).reshape(-1, 2)
         C = np.asarray(C, float).reshape(-1, 2, 2)
         cl = np.asarray(cl).reshape(-1)
         if p.shape[0] == 0:
             continue
-        a = associate(c_pos, c_cov, c_cls, p, C, cl, gate_chi2=gate_chi2, gate_m=gate_m)
-        info = np.linalg.inv(C)
-        for r, j in a.pairs:
-            clusters[r].append((k, int(j)))
-            c_info[r] = c_info[r] + info[j]
-            c_infop[r] = c_infop[r] + info[j] @ p[j]
-        new = a.unmatched_cols
-        for j in new:
-            clusters.append([(k, int(j))])
-        c_info = np.concatenate([c_info, info[new]])
-        c_infop = np.concatenate([c_infop, np.einsum("nij,nj->ni", info[new], p[new])])
-        c_cls = np.concatenate([c_cls, cl[new].astype(np.int64)])
-        c_cov = np.linalg.inv(c_info)
-        c_pos = np.einsum("nij,nj->ni", c_cov, c_infop)
+        info = _inv2(C)  # (N_k, 2, 2)
+        infop = _matvec2(info, p)  # C^-1 p (N_k, 2)
+        if nc:
+            a = associate(c_pos, c_cov, c_cls[:nc], p, C, cl, gate_chi2=gate_chi2, gate_m=gate_m)
+            r, j, new = a.pairs[:, 0], a.pairs[:, 1], a.unmatched_cols
+            for rr, jj in zip(r.tolist(), j.tolist()):
+                clusters[rr].append((k, jj))
+            # a cluster gets at most one detection per node: the rows r are distinct
+            c_info[r] += info[j]
+            c_infop[r] += infop[j]
+        else:
+            new = np.arange(p.shape[0])
+        clusters.extend([(k, jj)] for jj in new.tolist())
+        m = new.size
+        c_info[nc:nc + m] = info[new]
+        c_infop[nc:nc + m] = infop[new]
+        c_cls[nc:nc + m] = cl[new]
+        nc += m
+        # cluster estimate: C = (sum C_i^-1)^-1, p = C sum C_i^-1 p_i
+        c_cov = _inv2(c_info[:nc])
+        c_pos = _matvec2(c_cov, c_infop[:nc])
     return clusters
+
+
+def _matvec2(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """M x for 2x2 matrices M (N, 2, 2) and vectors x (N, 2) -> (N, 2)."""
+    out = np.empty_like(x)
+    out[:, 0] = M[:, 0, 0] * x[:, 0] + M[:, 0, 1] * x[:, 1]
+    out[:, 1] = M[:, 1, 0] * x[:, 0] + M[:, 1, 1] * x[:, 1]
+    return out
+
+
+def _inv2(C: np.ndarray) -> np.ndarray:
+    """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
+    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(C)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out

@@ -8,14 +8,17 @@ Detections of the same object by several nodes (clustered by
   LiDAR joint constraints, solved by the edge node's solver
   (`edge_node.pose.mle.refine_poses`), then position and yaw from the fused
   skeleton (`edge_node.pose.yaw.torso_yaw`). The LiDAR terms of several nodes
-  for one joint are merged exactly (a sum of quadratic forms is one quadratic
-  form): Lambda = sum_k Sigma_k^-1, mu = Lambda^-1 sum_k Sigma_k^-1 mu_k.
-  The yaw is then fused with the nodes' own (temporally filtered) yaws
+  for one joint all enter the solver (`lidar_person`); it sums their quadratic
+  forms, which is their exact merge (`combine_gaussians`: Lambda = sum_k
+  Sigma_k^-1, mu = Lambda^-1 sum_k Sigma_k^-1 mu_k) up to a constant. The yaw is then fused with the nodes' own (temporally filtered) yaws
   (`FusionParams.yaw_with_nodes`).
 - people seen by one node, robots, and any person whose MLE did not converge:
   the node's own estimate, or the information-weighted combination of the
   nodes' planar estimates, C = (sum C_k^-1)^-1, p = C sum C_k^-1 p_k, and the
   precision-weighted circular mean of the yaws.
+
+All clusters are fused at once: each detection is a row with its cluster index,
+the per-cluster sums are one (clusters x detections) one-hot product.
 """
 
 from __future__ import annotations
@@ -86,6 +89,12 @@ def circular_fuse(yaw: np.ndarray, var: np.ndarray) -> tuple[float, float]:
     return float(wrap_angle(m)), float(1.0 / w.sum())
 
 
+try:  # import the edge solver with this module: its compiled kernels load at process start
+    import edge_node.pose.mle as _edge_mle  # noqa: F401
+except ImportError:  # pragma: no cover - depends on the edge package being installed
+    _edge_mle = None
+
+
 def _edge_solver():
     try:
         from edge_node.pose.mle import refine_poses
@@ -150,77 +159,96 @@ def multiview_refine(
     """Multi-view MLE (eq. 7) of Q persons seen by several nodes.
 
     persons: per fused person the (frame index, person index) members. All
-    their views enter the solver as they are; their LiDAR constraints are
-    merged per joint (`combine_gaussians`). The start is the members' refined
-    skeletons averaged joint by joint (a warm start next to the optimum), the
-    bone lengths come from the members' mean stature. Position = hip midpoint
-    with its covariance from the solver's Laplace covariance, yaw and its
-    variance from the torso (`torso_yaw`), as on the edge node.
+    their views enter the solver as they are, and so do all their LiDAR
+    constraint sets (`lidar_person`: the solver sums every set's quadratic form
+    per joint, the exact merge of `combine_gaussians` without forming it). The
+    start is the members' refined skeletons averaged joint by joint (a warm
+    start next to the optimum), the bone lengths come from the members' mean
+    stature. Position = hip midpoint with its covariance from the solver's
+    Laplace covariance, yaw and its variance from the torso (`torso_yaw`), as
+    on the edge node. Gathered frame by frame (one pass per node, not per member).
     """
     Q = len(persons)
     solver = solver or _edge_solver()
+    # member table: frame mk[n], person mi[n] of that frame, fused person mq[n]
+    mk = np.array([k for mem in persons for k, _ in mem], np.int64)
+    mi = np.array([i for mem in persons for _, i in mem], np.int64)
+    mq = np.repeat(np.arange(Q), [len(mem) for mem in persons])
     vm, vc, vv, vp = [], [], [], []
-    lm = np.zeros((Q, J, 3))
-    lc = np.broadcast_to(np.eye(3), (Q, J, 3, 3)).copy()
-    lv = np.zeros((Q, J), bool)
-    init = np.zeros((Q, J, 3))
-    stature = np.zeros(Q)
-    for q, mem in enumerate(persons):
-        l_means, l_covs, l_valid = [], [], []
-        jsum = np.zeros((J, 3))
-        jcnt = np.zeros(J)
-        st = []
-        for k, i in mem:
-            f = frames[k]
-            sel = np.flatnonzero(f.view_person == i)
-            vm.append(f.view_mean[sel])
-            vc.append(f.view_cov[sel])
-            vv.append(f.view_valid[sel])
-            vp.append(np.full(sel.size, q, np.int64))
-            if params.use_lidar and f.lidar_valid is not None and f.lidar_valid[i].any():
-                l_means.append(f.lidar_mean[i])
-                l_covs.append(f.lidar_cov[i])
-                l_valid.append(f.lidar_valid[i])
-            jsum += f.joints[i]
-            jcnt += 1.0
-            st.append(float(f.stature[i]))
-        if l_means:
-            lm[q], lc[q], lv[q] = combine_gaussians(np.stack(l_means), np.stack(l_covs), np.stack(l_valid))
-        init[q] = jsum / np.maximum(jcnt, 1)[:, None]
-        stature[q] = float(np.mean(st))
+    lm, lc, lv, lp = [], [], [], []
+    jsum = np.zeros((Q, J, 3))
+    cnt = np.zeros(Q)
+    st_sum = np.zeros(Q)
+    for k in np.unique(mk):
+        f = frames[k]
+        sel = mk == k
+        fi, fq = mi[sel], mq[sel]
+        q_of = np.full(f.n_persons, -1, np.int64)  # fused person of each of the frame's persons
+        q_of[fi] = fq
+        vq = q_of[f.view_person]
+        keep = vq >= 0
+        if keep.all():  # every view of the frame is used (the common case): no copies
+            vm.append(f.view_mean)
+            vc.append(f.view_cov)
+            vv.append(f.view_valid)
+            vp.append(vq)
+        else:
+            vm.append(f.view_mean[keep])
+            vc.append(f.view_cov[keep])
+            vv.append(f.view_valid[keep])
+            vp.append(vq[keep])
+        if params.use_lidar and f.lidar_valid is not None:
+            has = f.lidar_valid[fi].any(axis=1)
+            lm.append(f.lidar_mean[fi[has]])
+            lc.append(f.lidar_cov[fi[has]])
+            lv.append(f.lidar_valid[fi[has]])
+            lp.append(fq[has])
+        # start = mean of the members' skeletons, stature = mean of theirs (a person is once per frame)
+        jsum[fq] += f.joints[fi]
+        cnt[fq] += 1.0
+        st_sum[fq] += f.stature[fi]
+    init = jsum / np.maximum(cnt, 1.0)[:, None, None]
+    stature = st_sum / np.maximum(cnt, 1.0)
     lengths_of, sigma_of = _edge_bones()
     bone_lengths = lengths_of(stature)
     bone_sigma = sigma_of(bone_lengths, params.bone_sigma_frac, params.bone_sigma_min_m)
-    use_l = params.use_lidar and bool(lv.any())
+    n_l = sum(a.shape[0] for a in lp)
+    lidar = {}
+    if n_l:
+        lidar = dict(lidar_person=np.concatenate(lp))
+        l_args = (np.concatenate(lm), np.concatenate(lc), np.concatenate(lv))
+    else:
+        l_args = (None, None, None)
     res = solver(
         np.concatenate(vm),
         np.concatenate(vc),
         np.concatenate(vv),
         np.concatenate(vp),
         Q,
-        lm if use_l else None,
-        lc if use_l else None,
-        lv if use_l else None,
+        *l_args,
         bone_lengths,
         bone_sigma,
         init,
         max_iter=params.max_iter,
         tol=params.tol,
         unobserved_sigma=params.unobserved_sigma_m,
+        **lidar,
     )
     joints = np.asarray(res.joints, float)
     valid = np.asarray(res.valid, bool)
     cov = getattr(res, "covariance", None)
-    finite = np.all(np.isfinite(joints), axis=(1, 2))
+    finite = np.isfinite(joints.reshape(Q, -1)).all(axis=1)
     if cov is not None:
         cov = np.asarray(cov, float)
-        finite &= np.all(np.isfinite(cov), axis=(1, 2))
+        finite &= np.isfinite(cov.reshape(Q, -1)).all(axis=1)
     ok = np.asarray(res.converged, bool) & finite
-    joints = np.where(finite[:, None, None], joints, 0.0)
+    if not finite.all():  # never pass NaN / inf on: zero joints, identity covariance
+        joints = np.where(finite[:, None, None], joints, 0.0)
+        if cov is not None:
+            cov = np.where(finite[:, None, None], cov, np.eye(3 * J))
     # position = hip midpoint:  p = (x_L + x_R) / 2,  C = (C_LL + C_RR + C_LR + C_RL) / 4
     position = 0.5 * (joints[:, L_HIP, :2] + joints[:, R_HIP, :2])
     if cov is not None:
-        cov = np.where(finite[:, None, None], cov, np.eye(3 * J))
         C = cov.reshape(Q, J, 3, J, 3)
         pc = 0.25 * (
             C[:, L_HIP, :2, L_HIP, :2] + C[:, R_HIP, :2, R_HIP, :2] + C[:, L_HIP, :2, R_HIP, :2] + C[:, R_HIP, :2, L_HIP, :2]
@@ -232,6 +260,15 @@ def multiview_refine(
     if pc is None:
         pc = np.zeros((Q, 2, 2))
     return MultiviewResult(joints, valid, ok, position, pc, np.asarray(yaw, float), np.asarray(yaw_var, float))
+
+
+def _inv2(C: np.ndarray) -> np.ndarray:
+    """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
+    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(C)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
 
 
 def fuse_frames(
@@ -261,6 +298,10 @@ def fuse_frames(
         sc_l.append(np.concatenate([f.score, np.ones(R)]))
         kind.append(P)
     clusters = cluster_across_nodes(pos_l, cov_l, cls_l, gate_chi2=params.gate_chi2, gate_m=params.gate_m)
+    N = len(clusters)
+    if N == 0:
+        return Detections(t, np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.ones(0), np.zeros(0, bool),
+                          np.zeros(0, np.uint8), np.zeros(0), (), np.zeros((0, J, 3)), np.zeros((0, J), bool))
 
     # multi-view MLE for people seen by several nodes that sent views
     mv_idx = [
@@ -276,40 +317,53 @@ def fuse_frames(
         mv = multiview_refine(frames, [clusters[c] for c in mv_idx], params, solver)
         mv_row = {c: q for q, c in enumerate(mv_idx) if mv.ok[q]}
 
-    N = len(clusters)
-    out_p = np.zeros((N, 2))
-    out_C = np.zeros((N, 2, 2))
-    out_yaw = np.zeros(N)
-    out_yv = np.ones(N)
-    out_cls = np.zeros(N, np.uint8)
-    out_sc = np.zeros(N)
+    # every detection of every frame as one row n (frame order), cid[n] its cluster
+    pos, cov = np.concatenate(pos_l), np.concatenate(cov_l)
+    yaw, yvar, score = np.concatenate(yaw_l), np.concatenate(yv_l), np.concatenate(sc_l)
+    offs = np.cumsum([0] + [a.shape[0] for a in pos_l])
+    cid = np.empty(pos.shape[0], np.int64)
+    for c, cl in enumerate(clusters):
+        for k, i in cl:
+            cid[offs[k] + i] = c
+    onehot = np.zeros((N, pos.shape[0]))  # (N clusters, detections)
+    onehot[cid, np.arange(pos.shape[0])] = 1.0
+    # information-weighted planar fusion per cluster: C = (sum C_k^-1)^-1, p = C sum C_k^-1 p_k
+    info = _inv2(cov)
+    out_C = _inv2((onehot @ info.reshape(-1, 4)).reshape(N, 2, 2))
+    out_p = np.einsum("nij,nj->ni", out_C, onehot @ np.einsum("nij,nj->ni", info, pos))
+    # precision-weighted circular mean of the yaws: atan2(sum w sin, sum w cos), var = 1 / sum w
+    w = 1.0 / yvar
+    ws, wc, wsum = onehot @ (w * np.sin(yaw)), onehot @ (w * np.cos(yaw)), onehot @ w
+    out_sc = np.full(N, -np.inf)
+    np.maximum.at(out_sc, cid, score)
+    out_cls = np.concatenate(cls_l)[offs[[cl[0][0] for cl in clusters]] + [cl[0][1] for cl in clusters]]
     out_j = np.zeros((N, J, 3))
     out_jv = np.zeros((N, J), bool)
+    if mv_row:
+        c_mv = np.fromiter(mv_row.keys(), np.int64, len(mv_row))
+        q_mv = np.fromiter(mv_row.values(), np.int64, len(mv_row))
+        # the multi-view MLE skeleton gives position and yaw; the planar information fusion
+        # bounds the covariance from below (the solver's Laplace covariance ignores the nodes'
+        # modelling errors)
+        out_p[c_mv] = mv.position[q_mv]
+        out_j[c_mv], out_jv[c_mv] = mv.joints[q_mv], mv.valid[q_mv]
+        ym, yvm = mv.yaw[q_mv], mv.yaw_var[q_mv]
+        good = np.isfinite(ym) & np.isfinite(yvm) & (yvm > 0)
+        c_mv, ym, wm = c_mv[good], ym[good], 1.0 / (yvm[good] + params.yaw_sigma_floor_rad**2)
+        if params.yaw_with_nodes:  # the MLE yaw is one more term of the circular mean
+            ws[c_mv] += wm * np.sin(ym)
+            wc[c_mv] += wm * np.cos(ym)
+            wsum[c_mv] += wm
+        else:  # the MLE yaw alone
+            ws[c_mv], wc[c_mv], wsum[c_mv] = wm * np.sin(ym), wm * np.cos(ym), wm
+    out_yaw = np.asarray(wrap_angle(np.arctan2(ws, wc)), float)
+    out_yv = 1.0 / wsum
     members = []
     for c, cl in enumerate(clusters):
-        ps = np.stack([pos_l[k][i] for k, i in cl])
-        Cs = np.stack([cov_l[k][i] for k, i in cl])
-        ys = np.array([yaw_l[k][i] for k, i in cl])
-        yvs = np.array([yv_l[k][i] for k, i in cl])
-        out_cls[c] = cls_l[cl[0][0]][cl[0][1]]
-        out_sc[c] = max(sc_l[k][i] for k, i in cl)
-        p, C = info_fuse(ps, Cs)
-        y, yv = circular_fuse(ys, yvs)
-        q = mv_row.get(c)
-        if q is not None:
-            # the multi-view MLE skeleton gives position and yaw; the planar
-            # information fusion bounds the covariance from below (the solver's
-            # Laplace covariance ignores the nodes' modelling errors)
-            p = mv.position[q]
-            if np.isfinite(mv.yaw[q]) and np.isfinite(mv.yaw_var[q]) and mv.yaw_var[q] > 0:
-                y, yv = float(mv.yaw[q]), float(mv.yaw_var[q]) + params.yaw_sigma_floor_rad**2
-                if params.yaw_with_nodes:
-                    y, yv = circular_fuse(np.append(ys, y), np.append(yvs, yv))
-            out_j[c], out_jv[c] = mv.joints[q], mv.valid[q]
-        elif len(cl) == 1 and frames[cl[0][0]].joints is not None and cl[0][1] < kind[cl[0][0]]:
+        if len(cl) == 1 and c not in mv_row:
             k, i = cl[0]
-            out_j[c], out_jv[c] = frames[k].joints[i], frames[k].joints_valid[i]
-        out_p[c], out_C[c], out_yaw[c], out_yv[c] = p, C, y, yv
+            if frames[k].joints is not None and i < kind[k]:
+                out_j[c], out_jv[c] = frames[k].joints[i], frames[k].joints_valid[i]
         members.append(tuple(Member(frames[k].node_id, float(stamps[k]), pos_l[k][i], cov_l[k][i]) for k, i in cl))
     yaw_valid = np.isfinite(out_yv) & (out_yv <= params.yaw_sigma_max_rad**2)
     out_yv = np.where(np.isfinite(out_yv) & (out_yv > 0), out_yv, 1.0)

@@ -52,7 +52,9 @@ class CameraGeometry:
         z = cam[:, 2]
         zs = np.where(z > 0.05, z, 1.0)
         norm = cam[:, :2] / zs[:, None]
-        valid = (z > 0.05) & np.all(np.abs(norm) < self._bound, axis=1) & np.all(np.isfinite(flat), axis=1)
+        # per coordinate (no reductions over the length-2 / length-3 axes)
+        valid = ((z > 0.05) & (np.abs(norm[:, 0]) < self._bound[0]) & (np.abs(norm[:, 1]) < self._bound[1])
+                 & np.isfinite(flat[:, 0]) & np.isfinite(flat[:, 1]) & np.isfinite(flat[:, 2]))
         px = np.zeros((flat.shape[0], 2))
         if np.any(valid):
             out, _ = cv2.projectPoints(flat[valid].reshape(-1, 1, 3), self.rvec, self.t, self.K, self.dist)

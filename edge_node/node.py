@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from edge_node.pipeline import EdgePipeline, NodeFrame
+from edge_node.pose.mle import warmup as warmup_solver
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     node = site.node(args.node)
     stop = stop_event()
     pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway), (site.robot.length_m, site.robot.width_m))
+    warmup_solver()  # load the compiled pose kernels before the first frame
     sim_mode = site.perception.detector.backend == "sim"
     seed = args.seed if args.seed is not None else sum(map(ord, node.id))
     period = 1.0 / node.camera_rate_hz

@@ -311,7 +311,9 @@ class EdgePipeline:
             pxy = 0.5 * (init_cam[:, L_HIP, :2] + init_cam[:, R_HIP, :2])
             pts = scan.points[m]
             # only points that can belong to a detected person (or a robot beside it) matter
-            near = np.min(np.sum((pts[:, None, :2] - pxy[None]) ** 2, axis=-1), axis=1) <= lc.assoc_gate_m**2 * 2.0
+            # min_p |q - c_p|^2 <= 2 gate^2, as (N, P) planes (no reduction over a length-2 axis)
+            d2 = (pts[:, 0, None] - pxy[None, :, 0]) ** 2 + (pts[:, 1, None] - pxy[None, :, 1]) ** 2
+            near = d2.min(axis=1) <= lc.assoc_gate_m**2 * 2.0
             lidar_points = _voxel_downsample(pts[near], 0.04)
             cl = cluster_points(lidar_points, scan.origin, scan.angular_step_rad, base_m=lc.cluster_base_m,
                                 spacing_factor=lc.cluster_spacing_factor, min_points=lc.min_points)

@@ -142,3 +142,120 @@ def test_torso_yaw_of_a_rotated_template():
     assert np.all(var > 0)
     y2, var2 = torso_yaw(j, np.zeros((3, 17), bool))
     np.testing.assert_allclose(var2, np.pi**2)
+
+
+def test_compiled_solver_equals_the_numpy_reference():
+    """The block-sparse compiled kernel runs the reference's damped Newton step for step:
+    same iterations, same optimum, same Laplace covariance (to rounding)."""
+    rng = np.random.default_rng(11)
+    insts = [_instance(rng, n_views=1 + k % 3, drop=0.1 + 0.2 * (k % 3), lidar=k % 2 == 0) for k in range(12)]
+    for _, args in insts:
+        fast = mle.refine_poses(**args)
+        ref = mle.refine_poses(**args, method="numpy")
+        np.testing.assert_array_equal(fast.iterations, ref.iterations)
+        np.testing.assert_array_equal(fast.converged, ref.converged)
+        np.testing.assert_allclose(fast.joints, ref.joints, atol=1e-9)
+        np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-12)
+        np.testing.assert_allclose(fast.covariance, ref.covariance, atol=1e-9 * np.abs(ref.covariance).max())
+    with pytest.raises(ValueError, match="method"):
+        mle.refine_poses(**insts[0][1], method="dense")
+
+
+def test_block_cholesky_solves_the_damped_newton_system():
+    """mle_kernel.factor / solve on eq. 7's Hessian equal a dense solve, and a Hessian that is
+    not positive definite is reported as such."""
+    from edge_node.pose import mle_kernel as K
+
+    rng = np.random.default_rng(5)
+    S = mle._S
+    st = [S[k] for k in ("joint_at", "comp_ptr", "col_ptr", "ent_row", "upd_ptr", "upd_a", "upd_b", "upd_t", "bone_ent")]
+    for _ in range(3):
+        _, args = _instance(rng, n_views=2, lidar=True)
+        prob = _problem(args)
+        x = args["init"].reshape(1, -1) + rng.normal(0, 0.03, (1, 51))
+        _, g, H = prob.derivatives(x, False)
+        D, M, gk = np.empty((17, 3, 3)), np.empty((len(mle.BONES), 3, 3)), np.empty((17, 3))
+        K.derivatives(x.reshape(17, 3), np.ascontiguousarray(2 * prob.A[0]), prob.m[0].reshape(17, 3), float(prob.k[0]),
+                      prob.l[0].copy(), prob.w2[0].copy(), mle._IA64, mle._IB64, False, D, M, gk)
+        np.testing.assert_allclose(gk.reshape(-1), g[0], rtol=1e-10, atol=1e-10 * np.abs(g).max())
+        lam = 0.3
+        Ld, Lo = np.empty((17, 3, 3)), np.empty((len(S["ent_row"]), 3, 3))
+        assert K.factor(D, M, 1.0, lam, 0.0, 0, 17, st[0], *st[2:], Ld, Lo)
+        b = rng.normal(size=51)
+        y = np.ascontiguousarray(b.reshape(17, 3)[S["joint_at"]])
+        K.solve(Ld, Lo, 0, 17, S["col_ptr"], S["ent_row"], y)
+        xs = np.empty((17, 3))
+        xs[S["joint_at"]] = y
+        Hd = H[0] + lam * np.diag(np.diag(H[0]))
+        np.testing.assert_allclose(xs.reshape(-1), np.linalg.solve(Hd, b), rtol=1e-8, atol=1e-10)
+        # an indefinite matrix (negated) fails the factorisation
+        assert not K.factor(-D, -M, 1.0, 0.0, 0.0, 0, 17, st[0], *st[2:], Ld, Lo)
+
+
+def test_elimination_structure_has_fill_only_where_needed():
+    """Leaves first: every bone's block is in the factor, no fill outside the torso cycle."""
+    from edge_node.pose.mle_kernel import elimination_structure
+
+    S = elimination_structure(mle.BONES, 17)
+    pos = S["pos_of"]
+    blocks = {(int(S["ent_row"][e]), c) for c in range(17) for e in range(S["col_ptr"][c], S["col_ptr"][c + 1])}
+    bones = {(max(pos[a], pos[b]), min(pos[a], pos[b])) for a, b in mle.BONES}
+    assert bones <= blocks
+    fill = {(S["joint_at"][r], S["joint_at"][c]) for r, c in blocks - bones}
+    torso = {5, 6, 11, 12}
+    assert all(set(f) <= torso for f in fill) and len(fill) <= 1
+    # components: face 0-4 and body 5-16, contiguous in the order
+    assert list(S["comp_ptr"]) == [0, 5, 17]
+    assert set(S["joint_at"][:5]) == set(range(5))
+
+
+def test_compiled_start_equals_the_numpy_reference():
+    rng = np.random.default_rng(8)
+    for k in range(6):
+        _, args = _instance(rng, n_views=1 + k % 2, drop=0.2, lidar=k % 2 == 0)
+        kw = {a: args[a] for a in ("view_mean", "view_cov", "view_valid", "view_person", "n_persons", "lidar_mean",
+                                   "lidar_cov", "lidar_valid")}
+        for st in (None, np.array([1.75])):
+            fast = mle.initial_pose(**kw, stature=st)
+            ref = mle.initial_pose(**kw, stature=st, method="numpy")
+            np.testing.assert_allclose(fast, ref, atol=1e-12)
+
+
+def test_lidar_sets_of_several_nodes_sum_like_their_merged_gaussian():
+    """refine_poses with several LiDAR sets per person (lidar_person) minimises the same function
+    (up to a constant) as with their exact merge (`combine_gaussians`)."""
+    from central_layer.fusion import combine_gaussians
+
+    rng = np.random.default_rng(9)
+    _, args = _instance(rng, n_views=2)
+    truth = args["init"][0]
+    means, covs = [], []
+    for _ in range(2):
+        A = rng.normal(size=(17, 3, 3)) * 0.1
+        covs.append(A @ np.swapaxes(A, -1, -2) + 0.01 * np.eye(3))
+        means.append(truth + rng.normal(0, 0.05, truth.shape))
+    valid = np.zeros((2, 17), bool)
+    valid[0, [5, 6, 11]] = True
+    valid[1, [5, 11, 12]] = True
+    sets = dict(args, lidar_mean=np.stack(means), lidar_cov=np.stack(covs), lidar_valid=valid,
+                lidar_person=np.zeros(2, np.int64))
+    mu, C, v = combine_gaussians(np.stack(means), np.stack(covs), valid)
+    merged = dict(args, lidar_mean=mu[None], lidar_cov=C[None], lidar_valid=v[None])
+    a, b = mle.refine_poses(**sets), mle.refine_poses(**merged)
+    np.testing.assert_allclose(a.joints, b.joints, atol=1e-5)
+    assert not np.allclose(a.joints, mle.refine_poses(**args).joints, atol=1e-3)  # the LiDAR terms count
+
+
+def test_compiled_person_centres_equal_the_numpy_reference():
+    rng = np.random.default_rng(12)
+    _, a1 = _instance(rng, n_views=2, drop=0.3)
+    _, a2 = _instance(rng, n_views=1, drop=0.0)
+    vm = np.concatenate([a1["view_mean"]] + [a2["view_mean"]] * 3)  # views 0, 1: person 0; 2, 3, 4: persons 1-3
+    vc = np.concatenate([a1["view_cov"]] + [a2["view_cov"]] * 3)
+    vv = np.concatenate([a1["view_valid"]] + [a2["view_valid"]] * 3)
+    vv[3, mle._CENTER_JOINTS] = False  # person 2: no torso or leg joint, falls back to the others
+    vv[4] = False  # person 3: nothing observed
+    q = mle.quadratic_data(vm, vc, vv, np.array([0, 0, 1, 2, 3]), 4, None, None, None)
+    fast, ref = mle.person_centers(q), mle._person_centers_reference(q)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
+    assert np.all(np.isfinite(fast)) and np.array_equal(fast[3], [0.0, 0.0])

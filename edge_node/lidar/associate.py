@@ -77,7 +77,8 @@ def associate_points(
         hit = ok[:, None] & (u >= x0 - mx) & (u <= x1 + mx) & (w >= y0 - my) & (w <= y1 + my)
         frac = (member.T @ hit) / np.maximum(clusters.count, 1)[:, None]  # (K, Vc)
         np.maximum.at(inside.T, view_person[vs], frac.T)
-    dist = np.linalg.norm(clusters.centroid[:, None, :2] - person_xy[None, :, :], axis=-1)
+    cxy = clusters.centroid
+    dist = np.hypot(cxy[:, None, 0] - person_xy[None, :, 0], cxy[:, None, 1] - person_xy[None, :, 1])  # (K, P)
     admissible = (inside >= cfg.assoc_min_inside) & (dist <= cfg.assoc_gate_m)
     admissible &= (clusters.extent <= 2.0 * cfg.max_person_extent_m)[:, None]
     cost = np.where(admissible, (1.0 - inside) + dist / cfg.assoc_gate_m, 1e6)
@@ -155,10 +156,14 @@ def lidar_constraints(
     u = cxy - origin[None, None, :2]
     u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-9)
     v = np.stack([-u[..., 1], u[..., 0]], -1)
-    # surface line depth = a + b lat per band (least squares over the band's points)
-    rel = q[:, None, :2] - cxy[who]  # (M, J, 2)
-    dep = np.sum(rel * u[who], -1)
-    lat = np.sum(rel * v[who], -1)
+    # surface line depth = a + b lat per band (least squares over the band's points);
+    # dep = rel . u, lat = rel . v with rel = q_xy - c_xy, as (M, J) planes per coordinate
+    # (no reduction over a length-2 axis)
+    rx = q[:, None, 0] - cxy[who, :, 0]  # (M, J)
+    ry = q[:, None, 1] - cxy[who, :, 1]
+    uw, vw = u[who], v[who]  # (M, J, 2)
+    dep = rx * uw[..., 0] + ry * uw[..., 1]
+    lat = rx * vw[..., 0] + ry * vw[..., 1]
     slat2 = per_cell(lat * lat)
     spread = np.sqrt(slat2 / np.maximum(cnt, 1))
     b = np.where((cnt >= 4) & (spread >= 0.05), per_cell(lat * dep) / np.maximum(slat2, 1e-9), 0.0)
@@ -166,13 +171,15 @@ def lidar_constraints(
     lat_j = np.sum((x0[..., :2] - cxy) * v, -1)  # (P, J)
     depth_j = b * lat_j + cfg.surface_offset_m * _OFFSET_SCALE[None]
     mu = np.concatenate([cxy + depth_j[..., None] * u + lat_j[..., None] * v, x0[..., 2:3]], -1)
-    R = np.zeros((p, nj, 3, 3))
-    R[..., :2, 0] = u
-    R[..., :2, 1] = v
-    R[..., 2, 2] = 1.0
-    sr = cfg.sigma_range_m * _RANGE_SCALE
-    d = np.stack([sr**2, np.full_like(sr, cfg.sigma_lateral_m**2), np.full_like(sr, cfg.sigma_vertical_m**2)], -1)
-    S = np.einsum("pjik,jk,pjlk->pjil", R, d, R)
+    # Sigma = R_u diag(s_r^2, s_l^2, s_v^2) R_u^T with R_u = [u, u_perp, e_z]: the horizontal block
+    # s_r^2 u u^T + s_l^2 v v^T, s_v^2 vertically, no horizontal-vertical coupling
+    sr2 = (cfg.sigma_range_m * _RANGE_SCALE) ** 2  # (J,)
+    sl2 = cfg.sigma_lateral_m**2
+    S = np.zeros((p, nj, 3, 3))
+    for a in range(2):
+        for b in range(2):
+            S[..., a, b] = sr2 * u[..., a] * u[..., b] + sl2 * v[..., a] * v[..., b]
+    S[..., 2, 2] = cfg.sigma_vertical_m**2
     mean[:, LIDAR_JOINTS] = np.where(good[..., None], mu, 0.0)
     cov[:, LIDAR_JOINTS] = np.where(good[..., None, None], S, np.eye(3))
     valid[:, LIDAR_JOINTS] = good

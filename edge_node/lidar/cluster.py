@@ -9,6 +9,15 @@ horizontal distance
 
 cut at 1 merges points closer than the local point spacing allows, so far
 people do not fall apart and near people stay separate.
+
+A single-linkage tree cut at distance 1 groups exactly the points joined by a
+chain of pairs with D_ij <= 1 (the cophenetic distance is the minimax edge of
+the best chain), so the clusters are computed as the connected components of
+that pair graph, in one compiled pass: candidate pairs from a grid of cell size
+s_max = max(base, factor * step * max r) (neighbouring cells only), D_ij <= 1
+per pair, union-find (a KD-tree pair list plus scipy.sparse.csgraph spent ~0.5
+ms on ~10^4 pairs); O(N log N + E) instead of the O(N^2) distance matrix. `single_linkage_labels`
+keeps the scipy linkage form as the reference (tests).
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
+from numba import njit
 from scipy.spatial.distance import pdist
 
 
@@ -46,14 +56,7 @@ def cluster_points(
     if n == 1:
         raw = np.zeros(1, np.int64)
     else:
-        r = np.linalg.norm(pts[:, :2] - origin[:2], axis=1)
-        d = pdist(pts[:, :2])
-        if spacing_factor * angular_step_rad * r.max() <= base_m:
-            d = d / base_m  # every pair's scale is the base (the common case: ranges < base / spacing)
-        else:
-            ii, jj = np.triu_indices(n, k=1)
-            d = d / np.maximum(base_m, spacing_factor * angular_step_rad * 0.5 * (r[ii] + r[jj]))
-        raw = fcluster(linkage(d, method="single"), t=1.0, criterion="distance") - 1
+        raw = _components(pts[:, :2], origin, angular_step_rad, base_m, spacing_factor)
     counts = np.bincount(raw)
     good = np.flatnonzero(counts >= min_points)
     remap = np.full(counts.shape[0], -1)
@@ -73,3 +76,84 @@ def cluster_points(
     else:
         ext = np.zeros(0)
     return Clusters(labels, cen, ext, cnt.astype(np.int64))
+
+
+def _components(xy: np.ndarray, origin: np.ndarray, angular_step_rad: float, base_m: float,
+                spacing_factor: float) -> np.ndarray:
+    """Labels (N,) of the connected components of the pairs with D_ij <= 1 (module docstring):
+    |p_i - p_j| <= s_ij = max(base, factor * step * (r_i + r_j) / 2) <= s_max. xy (N, 2)."""
+    r = np.hypot(xy[:, 0] - origin[0], xy[:, 1] - origin[1])
+    s_max = max(base_m, spacing_factor * angular_step_rad * float(r.max()))
+    return _grid_components(np.ascontiguousarray(xy, dtype=float), r, float(s_max), float(base_m),
+                            float(spacing_factor * angular_step_rad))
+
+
+@njit("int64[::1](float64[:, ::1], float64[::1], float64, float64, float64)", cache=True)
+def _grid_components(xy, r, s_max, base, k_range):  # pragma: no cover - compiled
+    """Union-find over the pairs |p_i - p_j| <= max(base, k_range (r_i + r_j) / 2): candidate
+    pairs from a square grid of cell size s_max (a pair within s_max lies in neighbouring
+    cells), points sorted by cell key, each cell's run found by binary search. Labels (N,)
+    numbered in order of each component's first point; union by smaller root, path halving."""
+    n = xy.shape[0]
+    x0, y0 = xy[:, 0].min(), xy[:, 1].min()
+    cx = np.floor((xy[:, 0] - x0) / s_max).astype(np.int64)
+    cy = np.floor((xy[:, 1] - y0) / s_max).astype(np.int64)
+    ny = cy.max() + 3
+    key = (cx + 1) * ny + (cy + 1)  # neighbours' keys stay >= 0
+    order = np.argsort(key)
+    skey = key[order]
+    parent = np.arange(n)
+    s2 = s_max * s_max
+    # each unordered pair once: the rest of the own cell's run, then the half-neighbourhood
+    # (0, +1), (+1, -1), (+1, 0), (+1, +1)
+    for ii in range(n):
+        i = order[ii]
+        for nb in range(5):
+            if nb == 0:
+                kk, lo = key[i], ii + 1
+            else:
+                kk = key[i] + (0 if nb == 1 else 1) * ny + (1 if nb == 1 else nb - 3)
+                lo = np.searchsorted(skey, kk)
+            while lo < n and skey[lo] == kk:
+                j = order[lo]
+                lo += 1
+                ex, ey = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+                d2 = ex * ex + ey * ey
+                if d2 > s2:
+                    continue
+                lim = max(base, k_range * 0.5 * (r[i] + r[j]))
+                if d2 > lim * lim:
+                    continue
+                a, b = i, j
+                while parent[a] != a:
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                while parent[b] != b:
+                    parent[b] = parent[parent[b]]
+                    b = parent[b]
+                if a < b:
+                    parent[b] = a
+                elif b < a:
+                    parent[a] = b
+    labels = np.empty(n, np.int64)
+    nxt = 0
+    for i in range(n):
+        q = i
+        while parent[q] != q:
+            q = parent[q]
+        if q == i:
+            labels[i] = nxt
+            nxt += 1
+        else:
+            labels[i] = labels[q]  # the root is the component's lowest point: labelled already
+    return labels
+
+
+def single_linkage_labels(xy: np.ndarray, origin: np.ndarray, angular_step_rad: float, base_m: float,
+                          spacing_factor: float) -> np.ndarray:
+    """Reference for `_components`: scipy single linkage on D_ij (module docstring) cut at 1."""
+    n = xy.shape[0]
+    r = np.linalg.norm(xy - origin[:2], axis=1)
+    ii, jj = np.triu_indices(n, k=1)
+    d = pdist(xy) / np.maximum(base_m, spacing_factor * angular_step_rad * 0.5 * (r[ii] + r[jj]))
+    return fcluster(linkage(d, method="single"), t=1.0, criterion="distance") - 1

@@ -23,14 +23,16 @@ def roi_mask(
         return keep
     # the height band first (most returns are floor and walls), the rest on its survivors;
     # NaN fails every comparison
-    idx = np.flatnonzero((pts[:, 2] >= z_min) & (pts[:, 2] <= z_max))
-    q = pts[idx]
-    x, y = q[:, 0], q[:, 1]
+    z = pts[:, 2]
+    idx = np.flatnonzero((z >= z_min) & (z <= z_max))
+    x, y = pts[idx, 0], pts[idx, 1]
     inside = np.zeros(idx.size, dtype=bool)
     for x0, x1, y0, y1 in np.asarray(rects, dtype=float).reshape(-1, 4):
         inside |= (x >= x0 + margin) & (x <= x1 - margin) & (y >= y0 + margin) & (y <= y1 - margin)
-    ok = inside & np.isfinite(q).all(axis=1)
+    # (x, y, z are compared per coordinate: no reduction over the length-3 axis)
+    ok = inside & np.isfinite(x) & np.isfinite(y)
     if np.isfinite(max_range):
-        ok &= np.linalg.norm(q - origin, axis=1) <= max_range
+        zi = z[idx]
+        ok &= (x - origin[0]) ** 2 + (y - origin[1]) ** 2 + (zi - origin[2]) ** 2 <= max_range**2
     keep[idx[ok]] = True
     return keep

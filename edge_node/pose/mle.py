@@ -27,12 +27,20 @@ transverse curvature is clipped at 0 (per-term PSD projection, "projected
 Newton"), which with the positive definite data terms is always PD. Steps that
 do not lower the cost are rejected and the damping raised.
 
-Cost of an iteration (it is numpy-call bound: ~30 small calls, one LAPACK dposv
-per person): the Hessian is written with one np.put of its non-zero blocks,
-3x3 inverses use the adjugate (`_inv3`), people that stop leave the batch, and
-a person stops before evaluating a step whose predicted gain is <= tol x cost.
-No bone joins the face (joints 0-4) to the body, so the Laplace covariance
-inverts a (15, 15) and a (36, 36) block.
+Two implementations of the same algorithm (`refine_poses(method=...)`):
+"compiled" (default) runs it person by person in `mle_kernel` (numba), where
+the Hessian stays in its 3x3 block form (17 joint blocks + one block per bone)
+and each damped system is solved by a block Cholesky in a leaves-first
+elimination order with fill only inside the torso cycle (~2 kflop, not a dense
+51x51 factorisation); "numpy" (`_newton_reference`, for tests) is the dense
+batched version: the Hessian written with one np.put of its non-zero blocks,
+one LAPACK dposv per person, people that stop leave the batch. Both stop a
+person before evaluating a step whose predicted gain is <= tol x cost. No bone
+joins the face (joints 0-4) to the body, so the Laplace covariance inverts a
+(15, 15) and a (36, 36) block (the kernel: from the same block factor). The data
+terms (`quadratic_data`) and the start's candidate search (`start_kernel`) are
+compiled too; the kernels load from numba's on-disk cache at import
+(`warmup()` also touches the lazily loaded ones).
 
 The back-projected Gaussians are ~30x longer along each ray than across, so
 the start matters: `initial_pose` slides every view's mean along its ray
@@ -47,6 +55,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
+from edge_node.pose import mle_kernel as _kernel
+from edge_node.pose import start_kernel as _start_kernel
 from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates
 from schemas.skeleton import BONES, L_HIP, L_SHOULDER, R_HIP, R_SHOULDER
 
@@ -105,39 +115,22 @@ def _check(name: str, arr: np.ndarray, shape: tuple) -> np.ndarray:
     return arr
 
 
-# Cofactor (adjugate) index pairs of a row-major 3x3 matrix m (9,):
-# adj_k = m[_CA[k]] m[_CB[k]] - m[_CC[k]] m[_CD[k]], row-major, so that m^-1 = adj / det.
-_CA = np.array([4, 2, 1, 5, 0, 2, 3, 1, 0])
-_CB = np.array([8, 7, 5, 6, 8, 3, 7, 6, 4])
-_CC = np.array([5, 1, 2, 3, 2, 0, 4, 0, 1])
-_CD = np.array([7, 8, 4, 8, 6, 5, 6, 7, 3])
-
-
 def _inv3(m: np.ndarray) -> np.ndarray:
     """Inverse of 3x3 matrices (..., 3, 3) by the adjugate, inv = adj(m) / det(m),
-    det = m_00 adj_00 + m_01 adj_10 + m_02 adj_20 (inf / NaN where singular)."""
-    f = m.reshape(m.shape[:-2] + (9,))
-    adj = f[..., _CA] * f[..., _CB] - f[..., _CC] * f[..., _CD]
-    det = f[..., 0] * adj[..., 0] + f[..., 1] * adj[..., 3] + f[..., 2] * adj[..., 6]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return (adj / det[..., None]).reshape(m.shape)
-
-
-def _information(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Sigma^-1 (N, 17, 3, 3) where valid, 0 elsewhere; invalid / non-PD covariances are ignored."""
-    c = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    c[~valid] = _EYE3
-    w = _inv3(c)
-    tr = w[..., 0, 0] + w[..., 1, 1] + w[..., 2, 2]
-    ok = valid & np.isfinite(w.reshape(w.shape[:-2] + (9,))).all(-1) & (tr > 0)
-    w[~ok] = 0.0
-    return w
+    det = m_00 adj_00 + m_01 adj_10 + m_02 adj_20 (inf / NaN where singular); compiled
+    (`mle_kernel.inv3_batch`)."""
+    m = np.asarray(m, dtype=float)
+    return _kernel.inv3_batch(np.ascontiguousarray(m.reshape(-1, 3, 3))).reshape(m.shape)
 
 
 def quadratic_data(
-    view_mean, view_cov, view_valid, view_person, n_persons, lidar_mean, lidar_cov, lidar_valid
+    view_mean, view_cov, view_valid, view_person, n_persons, lidar_mean, lidar_cov, lidar_valid,
+    lidar_person=None,
 ) -> QuadraticData:
-    """Sum every view's and the LiDAR's Gaussians per person joint (the quadratic part of eq. 7)."""
+    """Sum every view's and the LiDAR's Gaussians per person joint (the quadratic part of eq. 7):
+    A_j = sum Sigma^-1, b_j = sum Sigma^-1 mu, c = sum mu^T Sigma^-1 mu (`mle_kernel.quadratic_sums`;
+    invalid joints and covariances without a finite positive definite inverse are ignored).
+    LiDAR: (P, 17, ...) one set per person, or (L, 17, ...) sets with their person lidar_person (L,)."""
     v = np.asarray(view_mean).shape[0]
     p = int(n_persons)
     view_mean = _check("view_mean", np.asarray(view_mean, dtype=float), (v, NJ, 3))
@@ -146,30 +139,25 @@ def quadratic_data(
     view_person = _check("view_person", np.asarray(view_person).astype(np.int64), (v,))
     if v and (view_person.min() < 0 or view_person.max() >= p):
         raise ValueError(f"view_person must index persons 0..{p - 1}, got range {view_person.min()}..{view_person.max()}")
-    W = _information(view_cov, view_valid)  # (V, 17, 3, 3)
-    Wm = np.matmul(W, view_mean[..., None])[..., 0]  # Sigma^-1 mu (V, 17, 3)
-    cv = np.vecdot(Wm.reshape(v, -1), view_mean.reshape(v, -1))  # mu^T Sigma^-1 mu summed over joints (V,)
-    obs_v = W[..., 0, 0] > 0
-    if v == p and np.array_equal(view_person, np.arange(p)):  # one view per person, in order
-        A, b, c, observed = W, Wm, cv, obs_v
-    else:  # sum the views of each person
-        onehot = np.zeros((p, v))
-        onehot[view_person, np.arange(v)] = 1.0
-        A = (onehot @ W.reshape(v, -1)).reshape(p, NJ, 3, 3)
-        b = (onehot @ Wm.reshape(v, -1)).reshape(p, NJ, 3)
-        c = onehot @ cv
-        observed = (onehot @ obs_v.astype(float)) > 0
     if lidar_mean is not None:
-        lidar_mean = _check("lidar_mean", np.asarray(lidar_mean, dtype=float), (p, NJ, 3))
-        lidar_cov = _check("lidar_cov", np.asarray(lidar_cov, dtype=float), (p, NJ, 3, 3))
-        lidar_valid = _check("lidar_valid", np.asarray(lidar_valid, dtype=bool), (p, NJ))
-        WL = _information(lidar_cov, lidar_valid)
-        WLm = np.matmul(WL, lidar_mean[..., None])[..., 0]
-        A = A + WL
-        b = b + WLm
-        c = c + np.vecdot(WLm.reshape(p, -1), lidar_mean.reshape(p, -1))
-        observed = observed | (WL[..., 0, 0] > 0)
-    return QuadraticData(A, b, c, observed)
+        if lidar_person is None:
+            lidar_person = np.arange(p, dtype=np.int64)
+        n_l = np.asarray(lidar_person).shape[0]
+        lidar_person = _check("lidar_person", np.asarray(lidar_person).astype(np.int64), (n_l,))
+        if n_l and (lidar_person.min() < 0 or lidar_person.max() >= p):
+            raise ValueError(f"lidar_person must index persons 0..{p - 1}")
+        lidar_mean = _check("lidar_mean", np.asarray(lidar_mean, dtype=float), (n_l, NJ, 3))
+        lidar_cov = _check("lidar_cov", np.asarray(lidar_cov, dtype=float), (n_l, NJ, 3, 3))
+        lidar_valid = _check("lidar_valid", np.asarray(lidar_valid, dtype=bool), (n_l, NJ))
+    else:
+        lidar_mean, lidar_cov, lidar_valid, lidar_person = _NO_LIDAR
+    c = np.ascontiguousarray
+    A, b, cc, observed = _kernel.quadratic_sums(c(view_mean), c(view_cov), c(view_valid), c(view_person), p,
+                                                c(lidar_mean), c(lidar_cov), c(lidar_valid), c(lidar_person))
+    return QuadraticData(A, b, cc, observed)
+
+
+_NO_LIDAR = (np.zeros((0, NJ, 3)), np.zeros((0, NJ, 3, 3)), np.zeros((0, NJ), bool), np.zeros(0, np.int64))
 
 
 class _Problem:
@@ -181,20 +169,14 @@ class _Problem:
 
     def __init__(self, q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, unobserved_sigma: float):
         p = q.A.shape[0]
-        # weak prior |x_j - x0_j|^2 / s_u^2 on unobserved joints: A += wu I, b += wu x0, c += wu |x0|^2
-        wun = (1.0 / unobserved_sigma**2) * (~q.observed)  # (P, 17)
-        A = q.A + wun[..., None, None] * _EYE3
-        b = q.b + wun[..., None] * init
-        c = q.c + np.einsum("pj,pjk,pjk->p", wun, init, init)
+        # weak prior |x_j - x0_j|^2 / s_u^2 on unobserved joints: A += wu I, b += wu x0, c += wu |x0|^2;
+        # then m_j = A_j^-1 b_j (P, 17, 3), k = c - sum_j b_j^T m_j (P,)
+        A, m, k = _kernel.centred_form(q.A, q.b, q.c, q.observed, np.ascontiguousarray(init, dtype=float),
+                                       1.0 / unobserved_sigma**2)
         self.p = p
         self.observed = q.observed
-        m = np.matmul(_inv3(A), b[..., None])[..., 0]  # (P, 17, 3) = A_j^-1 b_j
         self.m = m.reshape(p, 3 * NJ)
-        self.k = c - np.einsum("pjk,pjk->p", b, m)
-        self.Ad2diag = (2.0 * A).reshape(p, 9 * NJ)  # the 3x3 blocks of 2 A, joint by joint (P, 153)
-        Ad2 = np.zeros((p, (3 * NJ) ** 2))
-        Ad2[:, _IDX_DIAG] = self.Ad2diag
-        self.Ad2 = Ad2.reshape(p, 3 * NJ, 3 * NJ)  # 2 A, block diagonal, (P, 51, 51)
+        self.k = k
         self.A = A
         self.l = np.broadcast_to(np.asarray(bone_lengths, dtype=float), (p, NB)).copy()
         s = np.broadcast_to(np.asarray(bone_sigma, dtype=float), (p, NB))
@@ -206,14 +188,31 @@ class _Problem:
         self.w2 = 2.0 * self.w
 
     @property
+    def Ad2diag(self) -> np.ndarray:
+        """The 3x3 blocks of 2 A, joint by joint (P, 153) (built on first use, for the numpy path)."""
+        if "_Ad2diag" not in self.__dict__:
+            self._Ad2diag = (2.0 * self.A).reshape(self.p, 9 * NJ)
+        return self._Ad2diag
+
+    @property
+    def Ad2(self) -> np.ndarray:
+        """2 A, block diagonal, (P, 51, 51) (built on first use, for the numpy path)."""
+        if "_Ad2" not in self.__dict__:
+            Ad2 = np.zeros((self.p, (3 * NJ) ** 2))
+            Ad2[:, _IDX_DIAG] = self.Ad2diag
+            self._Ad2 = Ad2.reshape(self.p, 3 * NJ, 3 * NJ)
+        return self._Ad2
+
+    @property
     def Ad(self) -> np.ndarray:
         """A as a block-diagonal (P, 51, 51) matrix."""
         return 0.5 * self.Ad2
 
     def select(self, idx: np.ndarray) -> "_Problem":
         out = object.__new__(_Problem)
-        for name in ("observed", "m", "k", "Ad2", "Ad2diag", "A", "l", "w", "w2"):
-            setattr(out, name, getattr(self, name)[idx])
+        for name in ("observed", "m", "k", "A", "l", "w", "w2", "_Ad2", "_Ad2diag"):
+            if name in self.__dict__:
+                setattr(out, name, getattr(self, name)[idx])
         out.p = int(np.asarray(idx).size) if np.asarray(idx).dtype != bool else int(np.sum(idx))
         return out
 
@@ -303,32 +302,74 @@ def refine_poses(
     max_iter: int = 50,
     tol: float = 1e-9,
     unobserved_sigma: float = 0.5,
+    method: str = "compiled",
+    lidar_person=None,
 ) -> PoseRefinement:
     """Minimise eq. 7 for every person (see module docstring).
 
     view_mean (V, 17, 3), view_cov (V, 17, 3, 3), view_valid (V, 17), view_person (V,) in 0..P-1,
     n_persons P, lidar_mean (P, 17, 3) / lidar_cov (P, 17, 3, 3) / lidar_valid (P, 17) or all None,
-    bone_lengths and bone_sigma (P, len(BONES)) or broadcastable, init (P, 17, 3).
+    bone_lengths and bone_sigma (P, len(BONES)) or broadcastable, init (P, 17, 3);
+    lidar_person (L,): with it the LiDAR arrays are (L, 17, ...) constraint sets, set i of
+    person lidar_person[i] (several nodes' LiDAR for one person).
     Stops per person when an accepted step lowers the cost by <= tol x cost, or when the
     model predicts less than that; `converged` is False for people that hit max_iter.
+    method: "compiled" (the block-sparse numba kernel, `mle_kernel`) or "numpy" (the dense
+    reference `_newton_reference`, same algorithm step for step).
     """
     p = int(n_persons)
     if p < 0:
         raise ValueError(f"n_persons must be >= 0, got {n_persons}")
     if max_iter < 1:
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+    if method not in ("compiled", "numpy"):
+        raise ValueError(f"method must be 'compiled' or 'numpy', got {method!r}")
     init = _check("init", np.asarray(init, dtype=float), (p, NJ, 3))
-    q = quadratic_data(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid)
+    q = quadratic_data(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
+                       lidar_person)
     if p == 0:
         z = np.zeros(0)
         return PoseRefinement(init.copy(), np.zeros((0, NJ), bool), z, np.zeros(0, int), np.zeros(0, bool),
                               np.zeros((0, 3 * NJ, 3 * NJ)))
     prob = _Problem(q, bone_lengths, bone_sigma, init, unobserved_sigma)
-    return _newton(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol)
+    if method == "numpy":
+        return _newton_reference(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol)
+    return _newton_compiled(prob, init, max_iter, tol)
 
 
-def _newton(prob: _Problem, x: np.ndarray, max_iter: int, tol: float) -> PoseRefinement:
-    """Damped Newton batched over people.
+_S = _kernel.elimination_structure(BONES, NJ)  # block structure of the Cholesky factor (see mle_kernel)
+_IA64, _IB64 = _IA.astype(np.int64), _IB.astype(np.int64)
+
+
+def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float) -> PoseRefinement:
+    """`_newton_reference`'s algorithm in the compiled block-sparse kernel (`mle_kernel.newton_batch`).
+    init (P, 17, 3). Covariances the kernel could not factorise (not reachable with positive
+    definite data terms) fall back to `_laplace_cov`."""
+    p = prob.p
+    x = np.empty((p, NJ, 3))
+    cost = np.empty(p)
+    iters = np.empty(p, dtype=np.int64)
+    conv = np.empty(p, dtype=bool)
+    cov = np.empty((p, 3 * NJ, 3 * NJ))
+    cov_ok = np.empty(p, dtype=bool)
+    S = _S
+    _kernel.newton_batch(
+        np.ascontiguousarray(2.0 * prob.A), np.ascontiguousarray(prob.m.reshape(p, NJ, 3)),
+        np.ascontiguousarray(prob.k, dtype=float), np.ascontiguousarray(prob.l), np.ascontiguousarray(prob.w2),
+        np.ascontiguousarray(init, dtype=float), int(max_iter), float(tol), _IA64, _IB64,
+        S["joint_at"], S["comp_ptr"], S["col_ptr"], S["ent_row"], S["upd_ptr"], S["upd_a"], S["upd_b"],
+        S["upd_t"], S["bone_ent"], x, cost, iters, conv, cov, cov_ok,
+    )
+    if not cov_ok.all():
+        bad = np.flatnonzero(~cov_ok)
+        cov[bad] = _laplace_cov(prob.select(bad), x[bad].reshape(bad.size, -1),
+                                np.zeros((bad.size, 3 * NJ, 3 * NJ)), np.zeros(bad.size, bool))
+    return PoseRefinement(joints=x, valid=prob.observed.copy(), cost=cost, iterations=iters, converged=conv,
+                          covariance=cov)
+
+
+def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float) -> PoseRefinement:
+    """Damped Newton batched over people (the numpy reference of the compiled kernel).
 
     Levenberg-Marquardt damping lambda diag(H), Nielsen's update of lambda from the gain
     ratio rho = actual / predicted decrease. Far from the minimum the Hessian is the
@@ -561,19 +602,16 @@ def least_squares_residuals(prob_args: dict):
 # ----------------------------------------------------------------------------------------------
 
 _CENTER_JOINTS = np.array([L_SHOULDER, R_SHOULDER, L_HIP, R_HIP, 13, 14, 15, 16])
+_CENTER_JOINTS64 = _CENTER_JOINTS.astype(np.int64)
 _HEAD_SHOULDER = np.array([0, 1, 2, 3, 4, 5, 6])
 
 
 def ray_axis(cov: np.ndarray) -> np.ndarray:
     """Unit dominant eigenvector (..., 3) of covariances (..., 3, 3) (the viewing ray of a
-    back-projected Gaussian), by 3 power iterations from -z; sign: pointing down."""
-    v = np.zeros(cov.shape[:-1])
-    v[..., 2] = -1.0
-    for _ in range(3):
-        v = np.einsum("...ij,...j->...i", cov, v)
-        v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
-    v = np.where(v[..., 2:3] > 0, -v, v)
-    return v
+    back-projected Gaussian), by 3 power iterations from -z; sign: pointing down
+    (`mle_kernel.ray_axis_batch`)."""
+    cov = np.asarray(cov, dtype=float)
+    return _kernel.ray_axis_batch(np.ascontiguousarray(cov.reshape(-1, 3, 3))).reshape(cov.shape[:-1])
 
 
 def column_points(view_mean, view_cov, view_valid, center) -> np.ndarray:
@@ -606,7 +644,14 @@ def stature_from_points(points: np.ndarray, valid: np.ndarray, prior: float) -> 
 
 def person_centers(q: QuadraticData) -> np.ndarray:
     """Horizontal centre (P, 2) of each person from the fused joint means of torso and legs,
-    weighted by their horizontal information (trace of the xy block)."""
+    weighted by their horizontal information (trace of the xy block); any observed joint if
+    none of those is (`mle_kernel.person_centers_batch`)."""
+    return _kernel.person_centers_batch(np.ascontiguousarray(q.A, dtype=float), np.ascontiguousarray(q.b, dtype=float),
+                                        np.ascontiguousarray(q.observed), _CENTER_JOINTS64)
+
+
+def _person_centers_reference(q: QuadraticData) -> np.ndarray:
+    """numpy form of `person_centers` (the test reference)."""
     A = q.A[:, _CENTER_JOINTS]
     ok = q.observed[:, _CENTER_JOINTS]
     Ai = np.where(ok[..., None, None], A, _EYE3)
@@ -679,6 +724,7 @@ def initial_pose(
     bone_sigma_frac: float = 0.05,
     bone_sigma_min: float = 0.015,
     n_yaw: int = 8,
+    method: str = "compiled",
 ) -> np.ndarray:
     """Start (P, 17, 3) for `refine_poses`: the best of n_yaw x 3 body-shape candidates.
 
@@ -693,8 +739,13 @@ def initial_pose(
        stature) is returned. The ray parameterisation keeps every start on the observed rays,
        the candidates choose the depth ordering (front/back, which leg is forward) that the
        local solver cannot change.
+
+    method: "compiled" (`start_kernel.best_candidates`, one candidate at a time) or "numpy"
+    (`_best_candidate_reference`, broadcasting over all candidates); the same arithmetic.
     """
     p = int(n_persons)
+    if method not in ("compiled", "numpy"):
+        raise ValueError(f"method must be 'compiled' or 'numpy', got {method!r}")
     view_mean = np.asarray(view_mean, dtype=float)
     view_cov = np.asarray(view_cov, dtype=float)
     view_valid = np.asarray(view_valid, dtype=bool)
@@ -715,9 +766,57 @@ def initial_pose(
         st, _ = stature_from_points(pts, seen, stature_prior)
     else:
         st = np.broadcast_to(np.asarray(stature, dtype=float), (p,)).astype(float)
-    tmpl = stride_templates()  # (G, 17, 3)
+    obs = q.observed
+    A = np.where(obs[..., None, None], q.A, _EYE3)
+    Ainv = _inv3(A)
+    m = np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0]  # fused means (P, 17, 3)
+    bl = st[:, None] * BONE_RATIO[None]
+    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2  # (P, B)
+    lv = np.zeros((p, NJ), bool) if lidar_mean is None else np.asarray(lidar_valid, dtype=bool) & ~seen
+    lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
+    d = ray_axis(view_cov) if v else np.zeros((0, NJ, 3))  # (V, 17, 3)
+    args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
+    return _best_candidate_reference(*args) if method == "numpy" else _best_candidate_compiled(*args)
+
+
+_TEMPLATES = np.ascontiguousarray(stride_templates())  # start body shapes (G, 17, 3), units of stature
+_STEPS_CHILD = np.concatenate([c for c, _, _ in _LIMB_STEPS]).astype(np.int64)
+_STEPS_PARENT = np.concatenate([pa for _, pa, _ in _LIMB_STEPS]).astype(np.int64)
+_STEPS_BONE = np.concatenate([b for _, _, b in _LIMB_STEPS]).astype(np.int64)
+_STEPS_PTR = np.cumsum([0] + [c.size for c, _, _ in _LIMB_STEPS]).astype(np.int64)
+
+
+def _yaws(n_yaw: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos, sin of the candidate yaws psi_k = 2 pi k / n_yaw (Y,)."""
     psi = np.arange(n_yaw) * (2 * np.pi / n_yaw)
-    cs, sn = np.cos(psi), np.sin(psi)
+    return np.cos(psi), np.sin(psi)
+
+
+def _best_candidate_compiled(cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, axis, obs, A, w,
+                             n_yaw) -> np.ndarray:
+    """`_best_candidate_reference` in compiled code (`start_kernel.best_candidates`)."""
+    cs, sn = _yaws(n_yaw)
+    c = np.ascontiguousarray
+    return _start_kernel.best_candidates(
+        c(cen, dtype=float), c(st, dtype=float), _TEMPLATES, cs, sn, c(view_mean), c(d), c(view_valid),
+        c(view_person), c(wsum, dtype=float), c(lm), c(lv), c(m), c(axis), c(obs), c(A), BONE_RATIO, _IA64, _IB64,
+        c(w), _STEPS_CHILD, _STEPS_PARENT, _STEPS_BONE, _STEPS_PTR)
+
+
+def _best_candidate_reference(cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, axis, obs, A, w,
+                              n_yaw) -> np.ndarray:
+    """Steps 2-3 of `initial_pose` with numpy broadcasting over (P, Y, G, 17, 3) (the reference of
+    `start_kernel.best_candidates`). cen (P, 2), st (P,), view_* (V, ...), d (V, 17, 3) ray axes,
+    wsum (P, 17) valid views per joint, lm / lv (P, 17, 3) / (P, 17) LiDAR means used where no view
+    saw the joint, m / axis (P, 17, 3) fused means and ray axes, obs (P, 17), A (P, 17, 3, 3),
+    w (P, B) bone weights -> start (P, 17, 3)."""
+    p, v = m.shape[0], view_mean.shape[0]
+    seen = wsum > 0
+    wv = view_valid.astype(float)
+    onehot = np.zeros((p, v))
+    onehot[view_person, np.arange(v)] = 1.0
+    tmpl = _TEMPLATES  # (G, 17, 3)
+    cs, sn = _yaws(n_yaw)
     off = np.stack(
         [cs[:, None, None] * tmpl[None, :, :, 0] - sn[:, None, None] * tmpl[None, :, :, 1],
          sn[:, None, None] * tmpl[None, :, :, 0] + cs[:, None, None] * tmpl[None, :, :, 1]],
@@ -727,7 +826,6 @@ def initial_pose(
     tz = st[:, None, None, None] * tmpl[None, None, :, :, 2]  # (P, 1, G, 17)
     cand = np.concatenate([target, np.broadcast_to(tz, target.shape[:-1])[..., None]], -1)
     if v:
-        d = ray_axis(view_cov)  # (V, 17, 3)
         dxy = d[..., :2]
         den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), 1e-6)
         rel = view_mean[:, None, None, :, :2] - target[view_person]  # (V, Y, G, 17, 2)
@@ -736,23 +834,31 @@ def initial_pose(
         acc = (onehot @ (pt * wv[:, None, None, :, None]).reshape(v, -1)).reshape((p,) + pt.shape[1:])
         avg = acc / np.maximum(wsum, 1e-300)[:, None, None, :, None]
         cand = np.where(seen[:, None, None, :, None], avg, cand)
-    if lidar_mean is not None:
-        lv = np.asarray(lidar_valid, dtype=bool) & ~seen
-        cand = np.where(lv[:, None, None, :, None], np.asarray(lidar_mean, dtype=float)[:, None, None], cand)
-    obs = q.observed
-    A = np.where(obs[..., None, None], q.A, _EYE3)
-    Ainv = _inv3(A)
-    m = np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0]
-    cand = _project_limbs(cand, m, ray_axis(Ainv), obs, st)
+    cand = np.where(lv[:, None, None, :, None], lm[:, None, None], cand)
+    cand = _project_limbs(cand, m, axis, obs, st)
     # eq.-7 cost of every candidate
-    A = np.where(obs[..., None, None], q.A, 0.0)
+    A = np.where(obs[..., None, None], A, 0.0)
     e = cand - m[:, None, None]
     data = np.sum(e * np.matmul(A[:, None, None], e[..., None])[..., 0], axis=(-1, -2))
     bl = st[:, None] * BONE_RATIO[None]
-    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2
     dd = cand[..., _IA, :] - cand[..., _IB, :]
     r = np.sqrt(np.sum(dd * dd, -1)) - bl[:, None, None]
     total = data + np.einsum("pb,pygb->pyg", w, r * r)
     best = np.argmin(total.reshape(p, -1), axis=1)
     flat = cand.reshape(p, -1, NJ, 3)
     return flat[np.arange(p), best].copy()
+
+
+def warmup() -> None:
+    """Run one small synthetic person through `initial_pose` and `refine_poses`, so that every
+    compiled kernel is loaded from numba's cache (or compiled) before the first real frame.
+    For process start (the shells call it); the result is discarded."""
+    from edge_node.pose.anthropometry import template_pose
+
+    joints = template_pose(np.array([1.75]), np.zeros((1, 2)), np.zeros(1))  # (1, 17, 3)
+    cov = np.broadcast_to(np.diag([0.3, 0.03, 0.03]) ** 2, (1, NJ, 3, 3)).copy()
+    valid = np.ones((1, NJ), bool)
+    vp = np.zeros(1, np.int64)
+    init = initial_pose(joints, cov, valid, vp, 1, joints, cov, valid)
+    bl = 1.75 * BONE_RATIO[None]
+    refine_poses(joints, cov, valid, vp, 1, joints, cov, valid, bl, 0.05 * bl, init)

@@ -25,22 +25,34 @@ W_HEAD = 1.0
 PAIRS = ((5, 6), (11, 12), (3, 4), (1, 2), (7, 8), (13, 14))
 
 
-def _yaw_map(valid: np.ndarray) -> np.ndarray:
-    """Linear map (P, 2, 51) from the flattened joints to F for each person's valid joints."""
-    p = valid.shape[0]
-    L = np.zeros((p, 2, 17, 3))
+def _term_maps() -> np.ndarray:
+    """Linear maps (len(PAIRS) + 1, 2, 51) of the terms of F: each pair's Rot(-90) (x_L - x_R)_xy,
+    then the head term W_HEAD (nose - (l_sh + r_sh) / 2)_xy."""
+    M = np.zeros((len(PAIRS) + 1, 2, 17, 3))
     rot = np.array([[0.0, 1.0], [-1.0, 0.0]])  # Rot(-90): (a, b) -> (b, -a)
-    for a, b in PAIRS:
-        ok = (valid[:, a] & valid[:, b]).astype(float)
-        L[:, :, a, :2] += ok[:, None, None] * rot
-        L[:, :, b, :2] -= ok[:, None, None] * rot
-    sh = (valid[:, L_SHOULDER] & valid[:, R_SHOULDER] & valid[:, NOSE]).astype(float)
-    L[:, 0, NOSE, 0] += W_HEAD * sh
-    L[:, 1, NOSE, 1] += W_HEAD * sh
+    for k, (a, b) in enumerate(PAIRS):
+        M[k, :, a, :2] += rot
+        M[k, :, b, :2] -= rot
+    h = len(PAIRS)
+    M[h, :, NOSE, :2] += W_HEAD * np.eye(2)
     for s in (L_SHOULDER, R_SHOULDER):
-        L[:, 0, s, 0] -= 0.5 * W_HEAD * sh
-        L[:, 1, s, 1] -= 0.5 * W_HEAD * sh
-    return L.reshape(p, 2, 51)
+        M[h, :, s, :2] -= 0.5 * W_HEAD * np.eye(2)
+    return M.reshape(len(PAIRS) + 1, 2 * 51)
+
+
+_TERM_MAPS = _term_maps()
+_PA = np.array([a for a, _ in PAIRS])
+_PB = np.array([b for _, b in PAIRS])
+
+
+def _yaw_map(valid: np.ndarray) -> np.ndarray:
+    """Linear map (P, 2, 51) from the flattened joints to F for each person's valid joints:
+    the sum of the term maps whose joints are all valid."""
+    p = valid.shape[0]
+    use = np.empty((p, len(PAIRS) + 1))
+    use[:, :-1] = valid[:, _PA] & valid[:, _PB]
+    use[:, -1] = valid[:, L_SHOULDER] & valid[:, R_SHOULDER] & valid[:, NOSE]
+    return (use @ _TERM_MAPS).reshape(p, 2, 51)
 
 
 def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | None = None):
@@ -56,7 +68,9 @@ def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | No
     usable = n2 > 1e-6
     yaw = np.where(usable, np.arctan2(F[:, 1], F[:, 0]), 0.0)
     if covariance is not None:
-        C = np.einsum("pij,pjk,plk->pil", L, np.asarray(covariance, dtype=float), L)
+        # Cov_F = L Cov L^T (P, 2, 2), two batched matrix products (a three-operand einsum
+        # would loop naively over all five indices)
+        C = np.matmul(np.matmul(L, np.asarray(covariance, dtype=float)), np.swapaxes(L, 1, 2))
         g = np.stack([-F[:, 1], F[:, 0]], -1) / np.maximum(n2, 1e-12)[:, None]
         var = np.einsum("pi,pij,pj->p", g, C, g)
     else:
