@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test bench clean
+.PHONY: venv warm demo test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,10 +16,14 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-demo: $(STAMP)
+# Compile the numba kernels once (cached on disk; a second or two when warm).
+warm: $(STAMP)
+	$(BIN)/python -m sapcope.warmup
+
+demo: warm
 	$(BIN)/sapcope demo --scenario 6p --out runs/demo
 
-test: $(STAMP)
+test: warm
 	$(BIN)/python -m pytest -q
 
 clean:

@@ -32,6 +32,10 @@ COPY bench ./bench
 COPY sapcope ./sapcope
 COPY deploy ./deploy
 RUN pip install ".[serial]"
+# numba's machine code for the pose / tracking kernels, compiled at build time
+# into a cache the runtime user can read (and refresh)
+ENV NUMBA_CACHE_DIR=/opt/sapcope/numba_cache
+RUN python -m sapcope.warmup && chown -R sapcope:sapcope /opt/sapcope/numba_cache
 
 USER sapcope
 # `sapcope router` listens here
