@@ -5,6 +5,9 @@ tracker is not in the loop): planner at 1/T_s (10 Hz), bed plant and
 pedestrians at a finer step (``--plant-dt``, default 0.02 s).
 
     sapcope bench planner --humans 2,4,6 --runs 10 --methods sfm,mpc_pf,proposed --json out.json
+
+The robot, MPC, PS field, baselines and hallway come from the site config (``--site``, default
+deploy/site.toml): the table describes the planner configuration the deployed system runs.
     sapcope bench planner --pedestrians walk.csv --start 1.5,0,0 --goal 14.25,0 --json out.json
 
 Rows (one per scenario x method): scenario, method, runs, successes, collisions,
@@ -29,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from central_layer.planning import kinematics as kin
+from schemas.config import load_site
 from central_layer.planning.metrics import run_metrics
 from central_layer.planning.planner import METHODS, Planner
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
@@ -39,6 +43,8 @@ from sim.ped_replay import PedestrianReplay
 from sim.scenarios import GOAL_1, GOAL_2, scenario
 
 from bench.common import Progress, json_safe, write_json
+
+DEFAULT_SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
 
 
 @dataclass
@@ -51,7 +57,14 @@ class PlanningSetup:
 
     @staticmethod
     def default() -> "PlanningSetup":
+        """The built-in defaults of the config models."""
         return PlanningSetup(RobotConfig(), MPCConfig(), PSFieldConfig(), BaselinesConfig(), HallwayConfig())
+
+    @staticmethod
+    def from_site(path: Path | str = DEFAULT_SITE, overrides: list[str] | None = None) -> "PlanningSetup":
+        """The planning sections of a site config (what ``sapcope central`` runs)."""
+        site = load_site(Path(path), list(overrides or []))
+        return PlanningSetup(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway)
 
 
 @dataclass
@@ -222,6 +235,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=10, help="runs (seeds) per scenario and method")
     p.add_argument("--methods", default="sfm,mpc_pf,proposed", help=f"comma list from {','.join(METHODS)}")
     p.add_argument("--json", required=True, type=Path, help="output JSON path")
+    p.add_argument("--site", type=Path, default=DEFAULT_SITE,
+                   help="site config whose [robot] [mpc] [ps_field] [baselines] [hallway] are used "
+                   "(default deploy/site.toml)")
+    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                   help="config override, e.g. mpc.ps_weight=20")
     p.add_argument("--pedestrians", type=Path, help="CSV t,id,x,y of recorded people (replaces --humans)")
     p.add_argument("--start", help="robot start X,Y,YAW for --pedestrians (default 1.5,0,0)")
     p.add_argument("--goal", help="robot goal X,Y for --pedestrians (default: goal 1 then goal 2 of the hallway)")
@@ -243,7 +261,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1:
         print("error: --runs must be >= 1", file=sys.stderr)
         return 2
-    setup = PlanningSetup.default()
+    try:
+        setup = PlanningSetup.from_site(args.site, args.overrides)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     geom = hallway_geometry(setup.hallway)
     cases = []  # (scenario name, factory(seed) -> (people, start, waypoints, H, ids, time_limit))
     if args.pedestrians is not None:
@@ -302,7 +324,8 @@ def main(argv: list[str] | None = None) -> int:
                                         human_radius=setup.robot.human_radius_m)
                     d = met.as_dict()
                     d.update(reached=ep.reached, wall_contact=ep.wall_contact,
-                             fallbacks=int(sum(s.startswith("fallback") for s in ep.status)))
+                             fallbacks=int(sum(s.startswith("fallback") for s in ep.status)),
+                             recovery_steps=int(sum(s.startswith("recovery") for s in ep.status)))
                     Path(f"{stem}_metrics.json").write_text(json.dumps(json_safe(d), indent=2))
                 prog.update(note=f"{name} {m} run {r}")
             sm = np.concatenate(solves) if solves else np.zeros(0)

@@ -129,7 +129,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default="runs/demo", metavar="DIR", help="run folder (default runs/demo)")
     parser.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                         help="config override passed to every process")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="scenario seed (shorthand for --set sim.seed=N; default: the site's [sim] seed)")
     args = parser.parse_args(argv)
+    if args.seed is not None:
+        args.overrides.append(f"sim.seed={args.seed}")
     if args.delay_ms < 0 or args.jitter_ms < 0 or args.timeout <= 0:
         parser.error("--delay-ms and --jitter-ms must be >= 0 and --timeout > 0")
     site_path = Path(args.site).resolve()
@@ -177,6 +181,7 @@ def main(argv: list[str]) -> int:
     left = [name for name, pid in system.launcher.pids().items() if _exists(pid)]
     metrics = _metrics(rec, site, codes, time.monotonic() - started)
     metrics["scenario"] = scenario
+    metrics["seed"] = site.sim.seed
     metrics["delay_ms"], metrics["jitter_ms"] = args.delay_ms, args.jitter_ms
     metrics["failure"] = failure
     metrics["processes_left_behind"] = left

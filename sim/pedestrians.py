@@ -129,7 +129,13 @@ class PedestrianSim:
                 room_pref = self.hallway.inside(pass_point(pref), p.radius)
                 room_other = self.hallway.inside(pass_point(-pref), p.radius)
                 pref = np.where(~room_pref & room_other, -pref, pref)
-                side = np.sign(np.sum(n * (pass_point(pref) - pos), 1) + 1e-9)
+                # Tangential direction: beside the bed's long side (|b_x| < length / 2), along it towards
+                # the goal when that is clear (|n . e| > 0.2; else a person beside a standing bed whose goal
+                # lies behind it stands still); otherwise towards the chosen pass point.
+                ne = np.sum(n * e, 1)
+                bx = (pos - rp[:2]) @ np.array([np.cos(rp[2]), np.sin(rp[2])])
+                along = (np.abs(bx) < 0.5 * robot_size[0]) & (np.abs(ne) > 0.2)
+                side = np.where(along, np.sign(ne), np.sign(np.sum(n * (pass_point(pref) - pos), 1) + 1e-9))
                 block = np.maximum(-np.sum(rd * e, 1), 0.0)
                 ft = p.sidestep * np.linalg.norm(fr, axis=1) * block * side
                 f += w[:, None] * (fr + ft[:, None] * n)

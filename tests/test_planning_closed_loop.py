@@ -192,3 +192,14 @@ def test_bench_planner_cli_writes_json_npz_and_plots(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n")
     assert main(["--pedestrians", str(bad), "--json", str(js)]) == 2
+
+
+def test_sfm_bed_slows_while_its_steering_lags_the_turn():
+    p = _planner("sfm")
+    pose = np.array([12.5, -0.5, 0.0])
+    straight = np.array([0.55, 0.55, 0.0, 0.0])
+    ahead = p.sfm.command(pose, straight, np.array([15.0, -0.5]), 0.55, np.zeros((0, 5)))
+    turn = p.sfm.command(pose, straight, np.array([14.0, 1.5]), 0.55, np.zeros((0, 5)))  # 53 deg to the left
+    assert ahead[0] == pytest.approx(0.55, abs=0.02)
+    assert turn[0] < ahead[0] - 0.05            # slows (rate bound: by <= 0.1 m/s per step) for the turn
+    assert turn[2] > 0 > turn[3]                # and steers into it

@@ -2,9 +2,11 @@
 
 The undelayed main job must complete. With 100 +- 30 ms injected on every
 edge-node link (userspace delay proxy) the system must stay safe and make
-progress; completing is not asserted there, because the bed can still wedge
-its front corner against the end wall of the L under that delay (seen in 2 of
-6 delayed runs: a known planner weakness, see the issue notes).
+progress; completing is not asserted there: the bed can still reach the end
+wall of the L too late to turn under that delay. The planner's wedge recovery
+(central_layer/planning/recovery.py) backs it out, but 2 of 8 delayed runs
+(seeds 0-7, a loaded 2-core machine, capture->command p99 ~1 s) still timed out
+after repeated recoveries at the 120 s world limit (issue #6 notes).
 """
 
 from __future__ import annotations

@@ -250,21 +250,24 @@ class SocialMPC:
             return np.repeat(np.asarray(u_prev, float)[None], self.Nc, 0)
         return np.asarray(u_guess, dtype=float).reshape(self.Nc, 4)
 
-    def solve(self, x0, u_prev, ref, v_ref, humans_pred, u_guess=None, steer_ref=None) -> MPCSolution:
+    def solve(self, x0, u_prev, ref, v_ref, humans_pred, u_guess=None, steer_ref=None,
+              reverse_speed: float | None = None) -> MPCSolution:
         """One MPC step.
 
         x0 ``(3,)`` current state, u_prev ``(4,)`` last applied input, ref ``(N_p, 3)`` reference
         states for steps 1..N_p, v_ref ``(N_p,)`` wheel-speed reference, humans_pred
         ``(N_p, H, 3)`` predicted [x, y, yaw], u_guess ``(N_c, 4)`` nominal moves (shifted previous plan),
         steer_ref ``(>= N_c, 2)`` feed-forward steering of the route's curvature (R penalises d - steer_ref;
-        zeros = the paper's steering-magnitude term).
+        zeros = the paper's steering-magnitude term), reverse_speed [m/s]: wheel speeds down to
+        -(reverse_speed + speed_margin) are allowed even without ``allow_reverse`` (wedge recovery).
         """
         t0 = time.perf_counter()
         cfg, Np, Nc = self.cfg, self.Np, self.Nc
         x0 = np.asarray(x0, dtype=float)
         u_prev = np.clip(np.asarray(u_prev, dtype=float), -self.u_max, self.u_max)
+        u_lo = self.input_lower_bound(reverse_speed)
         ubar = self.nominal_inputs(u_prev, u_guess)
-        ubar = np.clip(ubar, self.u_min, self.u_max)
+        ubar = np.clip(ubar, u_lo, self.u_max)
         # ---- linearise: nominal rollout + analytic Jacobians ----
         u_steps = ubar[self.iu]                                   # (Np,4)
         xbar = kin.rollout(x0, u_steps, self.l_f, self.l_r, self.t_s)
@@ -311,12 +314,19 @@ class SocialMPC:
         rhs[1:] -= np.einsum("kij,kj->ki", A[1:], xbar[1:-1])
         l[rd:rd + 3 * Np] = rhs.ravel()
         u[rd:rd + 3 * Np] = rhs.ravel()
-        # wheel speeds <= reference speed profile + margin (a speed limit)
+        # wheel speeds in [lo_j, cap_j]: cap = min(v_max, v_ref + margin) (the profile is a speed limit;
+        # cap = 0 where v_ref < 0, backing out), lo = u_lo; both relaxed to what the rate bound reaches
+        # from u_prev so the box stays feasible: cap_j >= max(u_prev) - du (j + 1), lo_j <= min(u_prev) + du (j + 1).
         ru = self.rows["ub"]
-        cap = np.minimum(self.u_max[0], np.asarray(v_ref, float)[:Nc] + cfg.speed_margin)
-        cap = np.maximum(cap, np.maximum(self.u_min[0], np.max(u_prev[:2]) - self.du[0] * (np.arange(Nc) + 1)))
+        reach = self.du[0] * (np.arange(Nc) + 1)
+        vr = np.asarray(v_ref, float)[:Nc]
+        cap = np.minimum(self.u_max[0], np.where(vr < 0, 0.0, vr + cfg.speed_margin))
+        cap = np.maximum(cap, np.maximum(u_lo[0], np.max(u_prev[:2]) - reach))
+        lo = np.minimum(u_lo[0], np.min(u_prev[:2]) + reach)
         u[ru:ru + 4 * Nc:4] = cap
         u[ru + 1:ru + 4 * Nc:4] = cap
+        l[ru:ru + 4 * Nc:4] = lo
+        l[ru + 1:ru + 4 * Nc:4] = lo
         rr = self.rows["rate"]
         l[rr:rr + 4] = u_prev - self.du
         u[rr:rr + 4] = u_prev + self.du
@@ -386,7 +396,7 @@ class SocialMPC:
         solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and z is not None and np.isfinite(z).all()
         if solved:
             self._y = res.y.copy()
-            u_seq = np.clip(z[self.nx:self.nx + self.nu].reshape(Nc, 4), self.u_min, self.u_max)
+            u_seq = np.clip(z[self.nx:self.nx + self.nu].reshape(Nc, 4), u_lo, self.u_max)
             x_pred = kin.rollout(x0, u_seq[self.iu], self.l_f, self.l_r, self.t_s)
         else:
             self._y = None
@@ -399,6 +409,15 @@ class SocialMPC:
             timings_ms=dict(linearise=ms(t0, t1), build=ms(t1, t2), update=ms(t2, t3), solve=ms(t3, t4),
                             total=ms(t0, t4), post=ms(t4, t5)),
         )
+
+    def input_lower_bound(self, reverse_speed: float | None = None) -> np.ndarray:
+        """Lower input bound ``(4,)``: -u_max, wheel speeds >= 0 without ``allow_reverse``, and
+        >= -(reverse_speed + speed_margin) when a reverse speed is given."""
+        if reverse_speed is None:
+            return self.u_min
+        lo = self.u_min.copy()
+        lo[:2] = np.maximum(-self.u_max[:2], min(lo[0], -(reverse_speed + self.cfg.speed_margin)))
+        return lo
 
     def _human_rows(self, xs, c, s, hp, Ax, u) -> None:
         """-grad d . x - e_k <= -(r_h + c_min) + dbar - grad d . xbar  for the nearest Hc humans per step.

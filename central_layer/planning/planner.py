@@ -1,6 +1,7 @@
 """The planner of one robot: route following with the socially-aware MPC
 (``proposed``), the MPC with a symmetric potential field (``mpc_pf``,
 Rasekhipour et al. 2016) or the social force model (``sfm``, Helbing & Molnar 1995).
+The MPC methods back out of a wedge at a wall (``recovery.WedgeRecovery``).
 
 Pure core: time is an argument; the only clock read is ``perf_counter`` to report
 the planner's own compute time (``solve_ms``).
@@ -14,16 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from central_layer.planning import kinematics as kin
-from central_layer.planning.geometry import HallwayGeometry
+from central_layer.planning.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
+from central_layer.planning.recovery import WedgeRecovery, wedged
 from central_layer.planning.reference import Route
 from central_layer.planning.sfm import SocialForcePlanner
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
 
 METHODS = ("proposed", "mpc_pf", "sfm")
+# A wedged bed waits at most this many recovery.stuck_time_s for people near it before backing out.
+_HUMAN_WAIT = 3.0
 
 
 class PlannerInputError(ValueError):
@@ -33,7 +37,8 @@ class PlannerInputError(ValueError):
 @dataclass
 class PlanResult:
     """u0 ``(4,)``, u_seq ``(N_c, 4)``, x_pred ``(N_p + 1, 3)``; status is OSQP's status for the MPC
-    methods ("solved", or "fallback_shifted"/"fallback_stop" with the failed status after a colon),
+    methods ("solved", "recovery:solved" while backing out of a wedge, or "fallback_shifted"/"fallback_stop"
+    with the failed status after a colon),
     "sfm" for the SFM, "done" at the goal, "no_route" before set_route; solve_ms = compute time of step()."""
 
     u0: np.ndarray
@@ -68,6 +73,7 @@ class Planner:
         self.s = 0.0
         self._plan: np.ndarray | None = None     # last accepted u_seq (N_c, 4)
         self._fails = 0
+        self.recovery = WedgeRecovery(mpc.recovery)
         self.last_timings: dict = {}
 
     # ------------------------------------------------------------------
@@ -88,6 +94,7 @@ class Planner:
         self.s = 0.0
         self._plan = None
         self._fails = 0
+        self.recovery.reset()
 
     def step(self, t: float, robot_pose, robot_input, humans) -> PlanResult:
         """Plan at time ``t`` [s] from ``robot_pose (3,)`` [X, Y, psi], the last applied input
@@ -119,21 +126,35 @@ class Planner:
             v0 = max(float(v0), self.mpc_cfg.v_ref_min)
             u = self.sfm.command(pose, u_prev, target, v0, h)
             return self._result(u, np.repeat(u[None], Nc, 0), pose, "sfm", t0, False)
-        ref, v_ref, steer_ref = self.route.horizon(self.s, Np, self.mpc_cfg.t_s)
+        # wedged: stalled, nobody within recovery.human_clear_m (people passing close are a reason to
+        # stand, not a wedge; for 3 stuck times at most) and the heading into a near wall
+        rc = self.mpc_cfg.recovery
+        stalled = self.recovery.stalled_for(t)
+        wedge = (stalled >= rc.stuck_time_s
+                 and (stalled >= _HUMAN_WAIT * rc.stuck_time_s
+                      or _nearest_clearance(pose, self.robot, h[:, :2]) > rc.human_clear_m)
+                 and wedged(self.hallway, pose, self.robot.length_m, self.robot.width_m, rc.wall_dist_m))
+        recovering = self.recovery.update(t, self.s, wedge)
+        if recovering:
+            ref, v_ref, steer_ref = self.recovery.horizon(self.route, self.s, Np, self.mpc_cfg.t_s)
+        else:
+            ref, v_ref, steer_ref = self.route.horizon(self.s, Np, self.mpc_cfg.t_s, self.recovery.speed_cap(self.s))
         hp = predict_cvtr(h, Np, self.mpc_cfg.t_s)
         guess = None if self._plan is None else np.vstack([self._plan[1:], self._plan[-1:]])
-        sol = self.mpc.solve(pose, u_prev, ref, v_ref, hp, guess, steer_ref=steer_ref)
+        reverse = self.mpc_cfg.recovery.speed if recovering else None
+        u_lo = self.mpc.input_lower_bound(reverse)
+        sol = self.mpc.solve(pose, u_prev, ref, v_ref, hp, guess, steer_ref=steer_ref, reverse_speed=reverse)
         self.last_timings = sol.timings_ms
         if sol.solved:
             # OSQP meets constraints to its tolerance (1e-3): project the moves onto the bounds exactly
             u_seq = sol.u_seq.copy()
             prev = u_prev
             for j in range(len(u_seq)):
-                u_seq[j] = np.clip(np.clip(u_seq[j], prev - self.du, prev + self.du), self.mpc.u_min, self.u_max)
+                u_seq[j] = np.clip(np.clip(u_seq[j], prev - self.du, prev + self.du), u_lo, self.u_max)
                 prev = u_seq[j]
             self._plan = u_seq
             self._fails = 0
-            status = sol.status
+            status = f"recovery:{sol.status}" if recovering else sol.status
         else:
             self._fails += 1
             if self._plan is not None and self._fails <= self.mpc_cfg.fallback_steps:
@@ -165,6 +186,13 @@ class Planner:
                              self.robot.l_f, self.robot.l_r, self.mpc_cfg.t_s)
         return PlanResult(u0=np.asarray(u0, float).copy(), u_seq=np.asarray(u_seq, float).copy(), x_pred=x_pred,
                           status=status, solve_ms=1e3 * (time.perf_counter() - t0), done=done)
+
+
+def _nearest_clearance(pose: np.ndarray, robot: RobotConfig, xy: np.ndarray) -> float:
+    """Smallest border-to-border distance [m] footprint -> human disc for humans ``xy (H, 2)`` (inf if none)."""
+    if not len(xy):
+        return float("inf")
+    return float(rect_point_distance(pose, robot.length_m, robot.width_m, xy).min() - robot.human_radius_m)
 
 
 def _finite(a, shape, name) -> np.ndarray:

@@ -128,15 +128,18 @@ class Route:
         y = np.interp(s, self.s, self.xy[:, 1])
         return np.stack([x, y], -1), np.interp(s, self.s, self.psi), np.interp(s, self.s, self.v)
 
-    def horizon(self, s0: float, n: int, t_s: float):
+    def horizon(self, s0: float, n: int, t_s: float, v_cap: float | None = None):
         """Reference states ``(n, 3)``, speeds ``(n,)`` and feed-forward steering ``(n, 2)``
-        (zeros without ``steer``) at horizon steps 1..n from arc length s0 (inputs j use step j+1)."""
+        (zeros without ``steer``) at horizon steps 1..n from arc length s0 (inputs j use step j+1);
+        ``v_cap`` [m/s] caps the speed profile: s_{k+1} = s_k + T_s min(v(s_k), v_cap)."""
+        cap = np.inf if v_cap is None else v_cap
         ss = np.empty(n)
         s = s0
         for k in range(n):
-            s = min(s + t_s * float(np.interp(s, self.s, self.v)), self.length)
+            s = min(s + t_s * min(float(np.interp(s, self.s, self.v)), cap), self.length)
             ss[k] = s
         xy, psi, v = self.at(ss)
+        v = np.minimum(v, cap)
         if self.steer is None:
             steer = np.zeros((n, 2))
         else:

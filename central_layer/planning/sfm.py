@@ -8,7 +8,9 @@ weighted by 1 inside the field of view (angle to the walking direction <= phi) a
 Walls push with U(d) = U0 exp(-d / R): f = (U0 / R) exp(-d/R) n. The driving term is
 (v0 e - v) / tau. The robot baseline treats the bed as the agent: distances are
 taken from the rectangle's border, and the resulting desired CG velocity is
-followed like a vehicle (heading turned towards the velocity, no crabbing).
+followed like a vehicle (heading turned towards the velocity, no crabbing), slowing
+while the rate-limited steering lags the curvature the turn needs (as a driver does;
+without that the bed drove on straight into the end wall of the L).
 """
 
 from __future__ import annotations
@@ -99,16 +101,25 @@ class SocialForcePlanner:
         speed = float(np.linalg.norm(v))
         err = float(wrap_angle(np.arctan2(v[1], v[0]) - pose[2])) if speed > 1e-6 else 0.0
         # Vehicle-like: drive along the heading (forward only, creeping at >= 10 % of the SFM speed
-        # while the heading is far off), turn the heading towards the SFM velocity.
+        # while the heading is far off), turn the heading towards the SFM velocity. (Reversing when the
+        # SFM velocity points backwards was tried: it oscillates back and forth in front of people.)
         v_x = max(speed * np.cos(err), 0.1 * speed)
+        # Like a driver, slow down while the rate-limited steering lags the curvature the turn needs:
+        # pure-pursuit curvature towards the SFM velocity over the lookahead D, kappa* = 2 sin(err) / D,
+        # symmetric steering d* = atan(kappa* L / 2); v_x <= max(0.1 |v|, D_c rate / |d* - d|), so the
+        # steering catches up within D_c = steer_catchup_m (the bed does not drive on straight into a wall).
+        steer_rate = self.du[2] / self.mpc.t_s
+        d_need = np.arctan(np.sin(err) * self.robot.wheelbase / self.cfg.lookahead_m)
+        lag = abs(d_need - 0.5 * (u_prev[2] - u_prev[3]))
+        if v_x > 0 and lag > 1e-6:
+            v_x = min(v_x, max(0.1 * speed, self.cfg.steer_catchup_m * steer_rate / lag))
         # The yaw rate can only change as fast as the steering turns (alpha = 2 v cos d d_rate / L):
         # command at most sqrt(2 alpha |err|) so the turn can be stopped in time (less overshoot).
-        steer_rate = self.du[2] / self.mpc.t_s
-        alpha = 2.0 * max(v_x, 0.1) * np.cos(min(abs(u_prev[2]), 1.2)) * steer_rate / self.robot.wheelbase
+        alpha = 2.0 * max(abs(v_x), 0.1) * np.cos(min(abs(u_prev[2]), 1.2)) * steer_rate / self.robot.wheelbase
         w_lim = min(self.omega_max, np.sqrt(2.0 * alpha * abs(err)))
         omega = float(np.clip(self.cfg.k_heading * err, -w_lim, w_lim))
         # a vehicle turns on an arc: keep the curvature within what the steering can reach
-        omega = float(np.clip(omega, -1.5 * v_x, 1.5 * v_x))
+        omega = float(np.clip(omega, -1.5 * abs(v_x), 1.5 * abs(v_x)))
         if speed < 0.02:
             v_x, omega = 0.0, 0.0
         u = kin.inverse_body_velocity(v_x, 0.0, omega, self.robot.l_f, self.robot.l_r)

@@ -90,6 +90,38 @@ class OSQPSettings(Section):
     check_termination: int = Field(10, ge=1, description="Check termination every this many iterations.")
 
 
+class RecoveryConfig(Section):
+    """Recovery from a wedge (not in the paper). With N_c = 10 moves at pi/24 rad/s the MPC can change
+    the steering by only 7.5 deg within its plan, so a bed whose corner touches a wall with its
+    heading into it sees no feasible progress and stands still (a local minimum). When the route
+    progress stalls for ``stuck_time_s`` with the heading into a wall within ``wall_dist_m`` (and nobody
+    within ``human_clear_m``, for 3 stuck times at most), the planner pulls the reference back along the
+    route (reversing allowed whatever ``allow_reverse`` says) until the bed is ``backoff_m`` behind (twice,
+    three times as far when it sticks again at the same place), then creeps past the place at ``speed``
+    (see ``central_layer.planning.recovery``)."""
+
+    enabled: bool = Field(True, description="Detect the wedge and back out of it.")
+    stuck_time_s: float = Field(
+        3.0, gt=0, le=60, description="Stalled for this long (progress < stuck_progress_m) and wedged -> recover [s]."
+    )
+    stuck_progress_m: float = Field(0.15, gt=0, le=2, description="Route progress that counts as moving [m].")
+    wall_dist_m: float = Field(
+        0.15, gt=0, le=1, description="Wedged: the footprint moved 0.3 m ahead along its heading would come this close to a wall "
+        "(corners; inner wall corners) and closer than now [m]."
+    )
+    human_clear_m: float = Field(
+        2.0, ge=0, le=10,
+        description="Not while a person is this close to the footprint (border to border) [m]: standing for "
+        "people passing is yielding, not a wedge.",
+    )
+    backoff_m: float = Field(0.8, gt=0, le=5, description="How far back along the route the reference is pulled [m].")
+    speed: float = Field(
+        0.25, gt=0, le=1, description="Reversing speed of the pulled-back reference, and the creep speed past the "
+        "place afterwards [m/s].",
+    )
+    timeout_s: float = Field(10.0, gt=0, le=60, description="A recovery ends after this long at the latest [s].")
+
+
 class MPCConfig(Section):
     """The socially-aware MPC (paper eqs. 16-23) and its reference."""
 
@@ -102,8 +134,10 @@ class MPCConfig(Section):
     r: float = Field(0.5, ge=0, description="Steering weight R on d_f^2 + d_r^2 (J3) [1/rad^2].")
     t: float = Field(1.0, ge=0, description="Wheel-speed weight T on (v - v_ref)^2 (J3) [s^2/m^2].")
     ps_weight: float = Field(
-        30.0, ge=0,
-        description="Weight of the personal-space cost J1 (per human, per horizon step, averaged over footprint points).",
+        15.0, ge=0,
+        description="Weight of the personal-space cost J1 (per human, per horizon step, averaged over footprint "
+        "points). 30 made the bed swerve towards the wall while people passed and stand wedged there; 15 passes "
+        "them with the same clearance (planner bench 4p/6p).",
     )
     rate_weight: tuple[float, float, float, float] = Field(
         (0.5, 0.5, 5.0, 5.0), description="Small quadratic weight on input changes (not in the paper; smooths jerk).",
@@ -153,6 +187,7 @@ class MPCConfig(Section):
         5, ge=0, description="How many consecutive failed solves may reuse the shifted previous plan before stopping."
     )
     osqp: OSQPSettings = Field(default_factory=OSQPSettings, description="OSQP solver settings.")
+    recovery: RecoveryConfig = Field(default_factory=RecoveryConfig, description="Wedge recovery (`[mpc.recovery]`).")
 
     @model_validator(mode="after")
     def _horizons(self) -> "MPCConfig":
@@ -207,6 +242,11 @@ class SFMConfig(Section):
     out_of_view_weight: float = Field(0.5, ge=0, le=1, description="Weight c of forces from behind.")
     lookahead_m: float = Field(2.5, gt=0, description="Distance along the route of the point the desired velocity aims at [m].")
     k_heading: float = Field(0.5, gt=0, description="Heading gain: yaw-rate command = k * heading error [1/s].")
+    steer_catchup_m: float = Field(
+        0.5, gt=0, le=10,
+        description="The vehicle-like bed slows so that its rate-limited steering reaches the curvature the "
+        "SFM velocity needs within this distance [m] (a driver slowing for a turn; not in HM 1995).",
+    )
 
 
 class SymmetricPFConfig(Section):
@@ -218,7 +258,7 @@ class SymmetricPFConfig(Section):
     """
 
     sigma_m: float = Field(1.13, gt=0, le=5, description="Isotropic length scale sigma [m].")
-    weight: float = Field(30.0, ge=0, description="Weight of the field term (same role as mpc.ps_weight).")
+    weight: float = Field(15.0, ge=0, description="Weight of the field term (same role and value as mpc.ps_weight).")
 
 
 class BaselinesConfig(Section):
