@@ -4,6 +4,8 @@ State `x = [x, y, yaw, v, omega]` (m, m, rad, m/s, rad/s): position on the
 floor, heading (the direction of motion; for a person also the torso's
 facing), speed along the heading and turn rate. Pure numpy; time steps are
 arguments. Arrays may carry leading batch axes: `x (..., 5)`, `P (..., 5, 5)`.
+These functions are the specification of the motion and measurement models; the tracker's
+per-step numerics run the same equations compiled (`tracking_kernel.py`, tested against these).
 
 Motion model over a step `T` (exact integration of the CVTR ODE):
 

@@ -20,15 +20,27 @@ Output:                         x = sum_j mu_j x_j,  P = sum_j mu_j (P_j + (x_j 
 
 Yaw is an angle: means are taken of wrapped differences to a reference
 (`x_ref + sum mu wrap(x_i - x_ref)`), never of raw angles.
+
+Implementations: the numpy forms here (single track: `predict`, `update`, `combine`; batched:
+`*_batch_reference`) are the specification and the test oracle. The tracker runs the same
+equations as compiled kernels on the batched arrays (`tracking_kernel.py`, through
+`predict_combined`, `update_combined`, `update_detections`, `predict_batch`, `update_batch`,
+`combine_batch`): numpy's per-call overhead made a batched step ~150 array calls (~1 ms for 10
+tracks); the kernels do it in one call each. tests/test_cl_ekf.py holds them to the reference (1e-9).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from central_layer import ekf
+from central_layer import tracking_kernel as _kernel
 
 _MU_FLOOR = 1e-4
+# Floor of the predicted model probabilities c_j before mixing (avoids 0 / 0 in mu_i|j).
+_C_FLOOR = 1e-12
 
 
 # Taylor order of the small-matrix exponential (truncation < 0.5^11 / 11! ~ 1e-11 after scaling).
@@ -102,7 +114,7 @@ def predict(xs, Ps, mu, dt: float, noises: list[ekf.ProcessNoise], rates: np.nda
     M = xs.shape[0]
     Pi = transition_matrix(rates, dt)
     c = mu @ Pi  # (M,)
-    c = np.maximum(c, 1e-12)
+    c = np.maximum(c, _C_FLOOR)
     w = (Pi * mu[:, None]) / c[None, :]  # w[i, j] = mu_i|j
     x0 = np.empty_like(xs)
     P0 = np.empty_like(Ps)
@@ -131,7 +143,9 @@ def update(xs, Ps, c, z: np.ndarray, R: np.ndarray):
     return np.stack([r.x for r in res]), np.stack([r.P for r in res]), mu, res
 
 
-# ---------------------------------------------------------------- batched forms
+# ------------------------------------------------ batched forms: numpy reference
+# The specification of the compiled kernels (`tracking_kernel`, used through `predict_batch`,
+# `update_batch`, `combine_batch` below); kept as the test oracle, not used by the tracker.
 def _mean_b(xs: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Batched `_mean`: xs (K, M, 5), w (K, M) -> (K, 5)."""
     k = np.arange(xs.shape[0])
@@ -150,8 +164,8 @@ def _spread_b(xs, Ps, w, m):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
-def combine_batch(xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray):
-    """Batched `combine`: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M) -> (K, 5), (K, 5, 5)."""
+def combine_batch_reference(xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray):
+    """Numpy reference of `combine_batch` (batched `combine`): xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M) -> (K, 5), (K, 5, 5)."""
     m = _mean_b(xs, mu)
     return m, _spread_b(xs, Ps, mu, m)
 
@@ -184,22 +198,22 @@ def stack_noise(noises: list[ekf.ProcessNoise], K: int) -> ekf.ProcessNoise:
     return ekf.ProcessNoise(col("accel_sigma"), col("yaw_accel_sigma"), col("lateral_sigma"), col("speed_tau_s"))
 
 
-def predict_batch(xs, Ps, mu, dt: float, noises: list[ekf.ProcessNoise], rates: np.ndarray):
-    """Batched `predict` for K tracks sharing dt and models: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M).
+def predict_batch_reference(xs, Ps, mu, dt: float, noises: list[ekf.ProcessNoise], rates: np.ndarray):
+    """Numpy reference of `predict_batch` (batched `predict` for K tracks sharing dt and models: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M).
 
     All K x M mixed states are predicted in one batched EKF call.
     """
     K, M = mu.shape
     Pi = transition_matrix(rates, dt)
-    c = np.maximum(mu @ Pi, 1e-12)  # (K, M)
+    c = np.maximum(mu @ Pi, _C_FLOOR)  # (K, M)
     w = mu[:, :, None] * Pi[None] / c[:, None, :]  # (K, i, j): mu_i|j
     x0, P0 = _mix_b(xs, Ps, w)
     x1, P1 = ekf.predict(x0.reshape(K * M, 5), P0.reshape(K * M, 5, 5), dt, stack_noise(noises, K))
     return x1.reshape(K, M, 5), P1.reshape(K, M, 5, 5), c / c.sum(axis=1, keepdims=True)
 
 
-def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
-    """Batched `update` with [x, y, yaw] measurements z (K, 3) or per model (K, M, 3), R (K, 3, 3)
+def update_batch_reference(xs, Ps, c, z: np.ndarray, R: np.ndarray):
+    """Numpy reference of `update_batch` (batched `update` with [x, y, yaw] measurements z (K, 3) or per model (K, M, 3), R (K, 3, 3)
     (see ekf.update_batch). All K x M models in one batched EKF call.
 
     Lambda_j ~ exp(-(nis_j + ln det S_j) / 2) (the common (2 pi)^(m/2) cancels), mu_j+ ~ Lambda_j c_j,
@@ -214,3 +228,86 @@ def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
     mu = c * np.exp(logl)
     mu = np.maximum(mu / mu.sum(axis=1, keepdims=True), _MU_FLOOR)
     return x1.reshape(K, M, 5), P1.reshape(K, M, 5, 5), mu / mu.sum(axis=1, keepdims=True)
+
+
+# ------------------------------------------------- batched forms: compiled kernels (used)
+@dataclass(frozen=True)
+class ModelSet:
+    """A model set in the kernels' form: rates (M, M) (Lam), noise (M, 4) per model
+    [accel_sigma, yaw_accel_sigma, lateral_sigma, speed_tau_s] (C-contiguous float64)."""
+
+    rates: np.ndarray
+    noise: np.ndarray
+
+    @classmethod
+    def of(cls, noises: list[ekf.ProcessNoise], rates: np.ndarray) -> "ModelSet":
+        table = [[n.accel_sigma, n.yaw_accel_sigma, n.lateral_sigma, n.speed_tau_s] for n in noises]
+        return cls(np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(table, dtype=float))
+
+    @property
+    def m(self) -> int:
+        return int(self.rates.shape[0])
+
+
+def _f8(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def predict_combined(xs, Ps, mu, dt: float, models: ModelSet):
+    """Compiled `predict_batch_reference` followed by `combine_batch_reference`, one kernel call
+    (`tracking_kernel.imm_predict`): xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M) ->
+    xs (K, M, 5), Ps (K, M, 5, 5), c (K, M), x (K, 5), P (K, 5, 5)."""
+    K, M = mu.shape
+    out = (np.empty((K, M, 5)), np.empty((K, M, 5, 5)), np.empty((K, M)), np.empty((K, 5)), np.empty((K, 5, 5)))
+    _kernel.imm_predict(_f8(xs), _f8(Ps), _f8(mu), float(dt), models.rates, models.noise,
+                        ekf._SMALL_TURN, _C_FLOOR, _EXPM_ORDER, *out)
+    return out
+
+
+def update_combined(xs, Ps, c, z: np.ndarray, R: np.ndarray):
+    """Compiled `update_batch_reference` followed by `combine_batch_reference`, one kernel call
+    (`tracking_kernel.imm_update`): z (K, 3) or per model (K, M, 3), R (K, 3, 3) ->
+    xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M), x (K, 5), P (K, 5, 5), nis (K, M)."""
+    K, M = c.shape
+    if z.ndim == 2:
+        z = np.repeat(z[:, None, :], M, axis=1)
+    out = (np.empty((K, M, 5)), np.empty((K, M, 5, 5)), np.empty((K, M)), np.empty((K, 5)), np.empty((K, 5, 5)),
+           np.empty((K, M)))
+    _kernel.imm_update(_f8(xs), _f8(Ps), _f8(c), _f8(z), _f8(R), _MU_FLOOR, *out)
+    return out
+
+
+def update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, no_yaw_var: float):
+    """`update_combined` with the measurements gathered from a detection set (one kernel call,
+    `tracking_kernel.imm_update_detections`): track k gets detection rows[k] of pos (D, 2),
+    pos_cov (D, 2, 2), yaw (D,), yaw_var (D,); where not use_yaw[k] position only (each model's
+    own yaw as measurement, R_yaw = no_yaw_var). Returns xs, Ps, mu, x, P, nis as `update_combined`."""
+    K, M = c.shape
+    out = (np.empty((K, M, 5)), np.empty((K, M, 5, 5)), np.empty((K, M)), np.empty((K, 5)), np.empty((K, 5, 5)),
+           np.empty((K, M)))
+    _kernel.imm_update_detections(_f8(xs), _f8(Ps), _f8(c), _f8(pos), _f8(pos_cov), _f8(yaw), _f8(yaw_var),
+                                  np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(use_yaw, dtype=bool),
+                                  float(no_yaw_var), _MU_FLOOR, *out)
+    return out
+
+
+def predict_batch(xs, Ps, mu, dt: float, noises: list[ekf.ProcessNoise] | ModelSet, rates: np.ndarray | None = None):
+    """Batched `predict` for K tracks sharing dt and models (compiled; = `predict_batch_reference`):
+    xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M) -> xs, Ps, c (K, M)."""
+    models = noises if isinstance(noises, ModelSet) else ModelSet.of(noises, rates)
+    return predict_combined(xs, Ps, mu, dt, models)[:3]
+
+
+def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
+    """Batched `update` (compiled; = `update_batch_reference`): z (K, 3) or (K, M, 3), R (K, 3, 3) ->
+    xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M)."""
+    return update_combined(xs, Ps, c, z, R)[:3]
+
+
+def combine_batch(xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray):
+    """Batched `combine` (compiled; = `combine_batch_reference`): xs (K, M, 5), Ps (K, M, 5, 5),
+    mu (K, M) -> (K, 5), (K, 5, 5)."""
+    K = mu.shape[0]
+    x, P = np.empty((K, 5)), np.empty((K, 5, 5))
+    _kernel.imm_combine(_f8(xs), _f8(Ps), _f8(mu), x, P)
+    return x, P

@@ -7,7 +7,8 @@ whose corrected capture stamps lie within `fusion_window_s`):
     -> predict every track to the group's capture time (people: IMM of three
        EKFs, steady CVTR, manoeuvre CVTR and stopping (speed and turn rate
        decaying, `ekf.damped_step`); robot: steady and manoeuvre; `imm.py` /
-       `ekf.py`)
+       `ekf.py`, run as compiled kernels on all tracks of a class at once,
+       `tracking_kernel.py`)
     -> gated Hungarian assignment tracks <-> measurements (per class: people, robot)
     -> EKF update (yaw only when its innovation passes the flip gate)
     -> births (tentative; none inside the gate of an existing track),
@@ -33,12 +34,14 @@ Time is an argument (float seconds, CL clock) everywhere; nothing here reads a c
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from central_layer import ekf, imm
+from central_layer.tracking_kernel import wrap_angle as _wrap
 from central_layer.association import associate, mahalanobis_cost
 from central_layer.clock import ClockOffsets
 from central_layer.frames import PERSON, ROBOT, Detections, NodeFrame
@@ -61,6 +64,11 @@ STOP_TAU_S = 0.2
 STOP_RATES_HZ = (0.05, 1.0)
 
 
+def _sqrt(p: float) -> float:
+    """sqrt of a scalar as np.sqrt does it (nan for p < 0 or nan), without numpy's call overhead."""
+    return math.sqrt(p) if p >= 0.0 else math.nan
+
+
 @dataclass
 class Track:
     """One tracked object: an IMM over CVTR (and, for people, stopping) models at the tracker's time.
@@ -81,22 +89,20 @@ class Track:
     yaw_rejects: int = 0
     x: np.ndarray = field(default_factory=lambda: np.zeros(5))
     P: np.ndarray = field(default_factory=lambda: np.eye(5))
-    # latest detections per node: node -> ((stamp, position (2,), cov (2, 2), prior velocity (2,)), ...) (<= 3)
+    # latest detections per node: node -> ((stamp, position (2,), cov (2, 2), prior velocity (vx, vy)), ...) (<= 3)
     recent: dict = field(default_factory=dict)
 
     def refresh(self) -> None:
-        self.x, self.P = imm.combine(self.xs, self.Ps, self.mu)
+        x, P = imm.combine_batch(self.xs[None], self.Ps[None], self.mu[None])
+        self.x, self.P = x[0], P[0]
 
     def copy(self) -> "Track":
-        return replace(
-            self,
-            xs=self.xs.copy(),
-            Ps=self.Ps.copy(),
-            mu=self.mu.copy(),
-            x=self.x.copy(),
-            P=self.P.copy(),
-            recent=dict(self.recent),
-        )
+        """A copy with its own arrays and `recent` (dataclasses.replace without its per-call field introspection)."""
+        c = object.__new__(Track)
+        c.__dict__.update(self.__dict__)
+        c.xs, c.Ps, c.mu, c.x, c.P = self.xs.copy(), self.Ps.copy(), self.mu.copy(), self.x.copy(), self.P.copy()
+        c.recent = dict(self.recent)
+        return c
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,10 @@ class _Entry:
         return (self.t, self.frame.node_id, self.frame.stamp)
 
 
+def _entry_key(e: _Entry) -> tuple[float, str, float]:
+    return e.key
+
+
 @dataclass
 class _State:
     """Everything re-filtering restores: the tracks, the filter time and the id counter."""
@@ -235,6 +245,8 @@ class Tracker:
             PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
             ROBOT: np.array([[-a, a], [b, -b]]),
         }
+        # the same model sets in the compiled kernels' form (imm.ModelSet)
+        self._models = {c: imm.ModelSet.of(self._noise[c], self._rates[c]) for c in (PERSON, ROBOT)}
         self._pending: list[NodeFrame] = []
         self._entries: list[_Entry] = []  # sorted by key
         self._groups: list[tuple[float, float, tuple]] = []  # processed: (t_first, t_last, keys)
@@ -271,9 +283,9 @@ class Tracker:
                 self.counters["too_late"] += 1
                 continue
             e = _Entry(t, f)
-            keys = [x.key for x in self._entries]
-            i = bisect.bisect_left(keys, e.key)
-            if i < len(keys) and keys[i] == e.key:
+            key = e.key
+            i = bisect.bisect_left(self._entries, key, key=_entry_key)
+            if i < len(self._entries) and self._entries[i].key == key:
                 continue  # duplicate
             self._entries.insert(i, e)
             new.append(e)
@@ -300,20 +312,23 @@ class Tracker:
         if not trs or st.t is None:
             return TrackSet.empty(t)
         dt = float(t) - st.t
-        Xo = np.empty((len(trs), 5))
-        Po = np.empty((len(trs), 5, 5))
+        Xo = Po = None
         for c in (PERSON, ROBOT):
             idx = [k for k, tr in enumerate(trs) if tr.cls == c]
             if idx:
-                xs, Ps, mu = imm.predict_batch(
-                    np.stack([trs[k].xs for k in idx]),
-                    np.stack([trs[k].Ps for k in idx]),
-                    np.stack([trs[k].mu for k in idx]),
+                _, _, _, x, P = imm.predict_combined(
+                    np.array([trs[k].xs for k in idx]),
+                    np.array([trs[k].Ps for k in idx]),
+                    np.array([trs[k].mu for k in idx]),
                     dt,
-                    self._noise[c],
-                    self._rates[c],
+                    self._models[c],
                 )
-                Xo[idx], Po[idx] = imm.combine_batch(xs, Ps, mu)
+                if len(idx) == len(trs):  # one class only: the kernel's output is the result
+                    Xo, Po = x, P
+                    break
+                if Xo is None:
+                    Xo, Po = np.empty((len(trs), 5)), np.empty((len(trs), 5, 5))
+                Xo[idx], Po[idx] = x, P
         return TrackSet(
             float(t),
             np.array([tr.track_id for tr in trs], np.int64),
@@ -417,8 +432,8 @@ class Tracker:
             di = np.flatnonzero(det.cls == c)
             if not ti or di.size == 0:
                 continue
-            tp = np.stack([st.tracks[i].x[:2] for i in ti])
-            tP = np.stack([st.tracks[i].P[:2, :2] for i in ti])
+            tp = np.array([st.tracks[i].x[:2] for i in ti])
+            tP = np.array([st.tracks[i].P[:2, :2] for i in ti])
             a = associate(tp, tP, np.zeros(len(ti)), det.position[di], R_pos[di], np.zeros(di.size), gate_chi2=cfg.gate_chi2)
             for r, col in a.pairs:
                 pairs.append((st.tracks[ti[r]], int(di[col])))
@@ -434,8 +449,8 @@ class Tracker:
             same = [tr for tr in taken if tr.cls == det.cls[j]]
             if same:
                 d2, _ = mahalanobis_cost(
-                    np.stack([tr.x[:2] for tr in same]),
-                    np.stack([tr.P[:2, :2] for tr in same]),
+                    np.array([tr.x[:2] for tr in same]),
+                    np.array([tr.P[:2, :2] for tr in same]),
                     det.position[j : j + 1],
                     det.position_cov[j : j + 1],
                 )
@@ -448,8 +463,8 @@ class Tracker:
         keep = []
         for tr in st.tracks:
             stale = t - tr.last_update > self._timeout(tr)
-            lost = np.sqrt(max(tr.P[0, 0], tr.P[1, 1])) > cfg.max_pos_sigma_m
-            if stale or lost or not np.all(np.isfinite(tr.x)):
+            lost = _sqrt(max(tr.P[0, 0], tr.P[1, 1])) > cfg.max_pos_sigma_m
+            if stale or lost or not all(map(math.isfinite, tr.x.tolist())):
                 self.counters["deletions"] += 1
                 continue
             keep.append(tr)
@@ -486,15 +501,13 @@ class Tracker:
             trs = [tr for tr in tracks if tr.cls == c]
             if not trs:
                 continue
-            xs, Ps, mu = imm.predict_batch(
-                np.stack([tr.xs for tr in trs]),
-                np.stack([tr.Ps for tr in trs]),
-                np.stack([tr.mu for tr in trs]),
+            xs, Ps, mu, x, P = imm.predict_combined(
+                np.array([tr.xs for tr in trs]),
+                np.array([tr.Ps for tr in trs]),
+                np.array([tr.mu for tr in trs]),
                 dt,
-                self._noise[c],
-                self._rates[c],
+                self._models[c],
             )
-            x, P = imm.combine_batch(xs, Ps, mu)
             for k, tr in enumerate(trs):
                 tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs[k], Ps[k], mu[k], x[k], P[k]
 
@@ -507,7 +520,7 @@ class Tracker:
         """
         if not det.yaw_valid[j]:
             return False
-        nu_yaw = float(ekf.wrap_angle(det.yaw[j] - tr.x[2]))
+        nu_yaw = _wrap(float(det.yaw[j] - tr.x[2]))
         s_yaw = tr.P[2, 2] + det.yaw_var[j]
         if nu_yaw * nu_yaw / s_yaw <= self.cfg.yaw_gate_chi2:
             tr.yaw_rejects = 0
@@ -515,7 +528,7 @@ class Tracker:
         tr.yaw_rejects += 1
         if tr.yaw_rejects < 4:
             return False
-        if abs(float(ekf.wrap_angle(nu_yaw - np.pi))) < np.pi / 4:
+        if abs(_wrap(nu_yaw - np.pi)) < np.pi / 4:
             self._flip(tr)
         else:
             tr.Ps = tr.Ps.copy()
@@ -529,13 +542,18 @@ class Tracker:
         cfg = self.cfg
         # clock evidence (clock.py): a node's detection against another node's two
         # detections of the same track that bracket it in time, interpolated
+        evidence = self.clock.estimate and self._fresh_group
+        n_members = len(det.members)
         for tr, j in pairs:
-            if len(det.members) <= j:
+            if n_members <= j:
                 continue
-            u = tr.x[3] * np.array([np.cos(tr.x[2]), np.sin(tr.x[2])])
+            v, yaw = float(tr.x[3]), float(tr.x[2])
+            u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
+            recent = tr.recent
+            take = tr.confirmed and evidence
             for m in det.members[j]:
-                hist = tr.recent.get(m.node_id, ())
-                if tr.confirmed and self.clock.estimate and self._fresh_group and hist:
+                hist = recent.get(m.node_id, ())
+                if take and hist:
                     # the velocity the track had before the earliest of these detections:
                     # independent of their noise (a velocity that already saw them is correlated with it)
                     t1, p1, C1, u1 = hist[-1]
@@ -551,53 +569,35 @@ class Tracker:
                                     Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
                                     self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
                 if not hist or hist[-1][0] <= m.stamp:
-                    tr.recent[m.node_id] = (tuple(hist) + ((m.stamp, m.position, m.cov, u),))[-3:]
-        N = len(pairs)
-        z = np.zeros((N, 3))
-        R = np.zeros((N, 3, 3))
-        for n, (tr, j) in enumerate(pairs):
-            z[n, :2] = det.position[j]
-            R[n, :2, :2] = det.position_cov[j]
-            if self._yaw_usable(tr, det, j):
-                z[n, 2] = det.yaw[j]
-                R[n, 2, 2] = det.yaw_var[j]
-            else:  # position only: no yaw innovation, no yaw information
-                z[n, 2] = tr.x[2]
-                R[n, 2, 2] = _NO_YAW_VAR
-        # no_yaw rows: the yaw innovation of a position-only row is zero for the
-        # combined state; per model it is set to zero too
-        no_yaw = R[:, 2, 2] >= _NO_YAW_VAR
+                    recent[m.node_id] = (tuple(hist) + ((m.stamp, m.position, m.cov, u),))[-3:]
+        # the yaw gate of every pair first (it may flip a track's heading or open its yaw variance;
+        # each pair touches only its own track)
+        yaw_ok = [self._yaw_usable(tr, det, j) for tr, j in pairs]
+        # measurement of pair n (imm.update_detections): z = [position, yaw], R = blockdiag(position
+        # cov, yaw var) of its detection; position only (yaw not usable): no yaw innovation (z_yaw =
+        # each model's own yaw) and no yaw information (R_yaw = _NO_YAW_VAR)
         trs = [tr for tr, _ in pairs]
         # batched per model set (people and the robot run IMMs of different sizes)
         for M in sorted({tr.mu.shape[0] for tr in trs}):
             rows = [n for n, tr in enumerate(trs) if tr.mu.shape[0] == M]
-            xs = np.stack([trs[n].xs for n in rows])
-            Ps = np.stack([trs[n].Ps for n in rows])
-            mu = np.stack([trs[n].mu for n in rows])
-            zr, Rr, nyr = z[rows], R[rows], no_yaw[rows]
-            xs1, Ps1, mu1 = imm.update_batch(xs, Ps, mu, zr, Rr) if not nyr.any() else self._update_mixed(xs, Ps, mu, zr, Rr, nyr)
-            x, P = imm.combine_batch(xs1, Ps1, mu1)
+            xs = np.array([trs[n].xs for n in rows])
+            Ps = np.array([trs[n].Ps for n in rows])
+            mu = np.array([trs[n].mu for n in rows])
+            xs1, Ps1, mu1, x, P, _ = imm.update_detections(
+                xs, Ps, mu, det.position, det.position_cov, det.yaw, det.yaw_var,
+                [pairs[n][1] for n in rows], [yaw_ok[n] for n in rows], _NO_YAW_VAR,
+            )
             for k, n in enumerate(rows):
                 tr = trs[n]
                 tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs1[k], Ps1[k], mu1[k], x[k], P[k]
         for tr in trs:
             # canonical heading: a track clearly moving backwards has its yaw reversed
-            if tr.x[3] < -2.0 * np.sqrt(tr.P[3, 3]) and tr.x[3] < -0.2:
+            if tr.x[3] < -2.0 * _sqrt(tr.P[3, 3]) and tr.x[3] < -0.2:
                 self._flip(tr)
             tr.hits += 1
             tr.last_update = max(tr.last_update, t)
             if not tr.confirmed and tr.hits >= cfg.confirm_hits:
                 tr.confirmed = True
-
-    @staticmethod
-    def _update_mixed(xs, Ps, mu, z, R, no_yaw):
-        """Batched update where rows flagged no_yaw get each model's own yaw as measurement (zero innovation).
-
-        z (K, 3) -> per model zj (K, M, 3), zj[k, j, 2] = xs[k, j, yaw] where no_yaw[k].
-        """
-        zj = np.repeat(z[:, None, :], mu.shape[1], axis=1)
-        zj[no_yaw, :, 2] = xs[no_yaw, :, 2]
-        return imm.update_batch(xs, Ps, mu, zj, R)
 
     @staticmethod
     def _flip(tr: Track) -> None:

@@ -233,3 +233,71 @@ def test_stopping_person_is_not_extrapolated_through():
     r = np.array([_stop_run(seed) for seed in range(6)])
     assert r[:, 0].mean() <= 0.29
     assert r[:, 1].mean() <= 0.065
+
+
+def _use_numpy_reference_imm(monkeypatch):
+    """Make the tracker run the numpy reference of the IMM (imm.*_reference) instead of the compiled kernels."""
+    from central_layer import ekf, imm
+
+    calls = []
+
+    def predict_combined(xs, Ps, mu, dt, models):
+        calls.append("predict")
+        noises = [ekf.ProcessNoise(*row) for row in models.noise]
+        x1, P1, c = imm.predict_batch_reference(xs, Ps, mu, dt, noises, models.rates)
+        return (x1, P1, c, *imm.combine_batch_reference(x1, P1, c))
+
+    def update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, no_yaw_var):
+        calls.append("update")
+        rows, use_yaw = np.asarray(rows), np.asarray(use_yaw, bool)
+        K, M = c.shape
+        z = np.repeat(np.column_stack([pos[rows], yaw[rows]])[:, None, :], M, axis=1)
+        z[~use_yaw, :, 2] = xs[~use_yaw, :, 2]
+        R = np.zeros((K, 3, 3))
+        R[:, :2, :2] = pos_cov[rows]
+        R[:, 2, 2] = np.where(use_yaw, yaw_var[rows], no_yaw_var)
+        x1, P1, mu = imm.update_batch_reference(xs, Ps, c, z, R)
+        return (x1, P1, mu, *imm.combine_batch_reference(x1, P1, mu), None)
+
+    monkeypatch.setattr(imm, "predict_combined", predict_combined)
+    monkeypatch.setattr(imm, "update_detections", update_detections)
+    monkeypatch.setattr(imm, "combine_batch", imm.combine_batch_reference)
+    return calls
+
+
+def _people_and_robot_frames():
+    """Delayed, reordered frames of 4 walkers seen by the nodes, plus the robot (2-model IMM) on isn1."""
+    world = simulate_world(4, 6.0, seed=11)
+    frames = delay_frames(synthetic_frames(world, seed=12), 0.1, 0.05, seed=13)
+    out = []
+    for f in frames:
+        if f.node_id == "isn1":
+            t = f.stamp
+            f = NodeFrame(
+                f.node_id, f.stamp, f.arrival, f.pose, f.pose_cov, f.score,
+                robot_pose=np.array([[6.0 + 0.4 * t, -1.0 + 0.2 * np.sin(t), 0.3 + 0.1 * t]]),
+                robot_pose_cov=np.diag([0.04**2, 0.04**2, 0.05**2])[None],
+            )
+        out.append(f)
+    return out
+
+
+def test_compiled_tracker_equals_numpy_reference(monkeypatch):
+    """The tracker on the compiled IMM kernels gives the numpy reference's tracks to 1e-9
+    (people with the stopping model, the robot's 2-model IMM, out-of-order re-filtering, publish extrapolation)."""
+    frames = _people_and_robot_frames()
+    cfg = TrackerConfig(estimate_clock_offsets=False)
+    fast = _run(frames, 6.5, cfg)
+    with monkeypatch.context() as m:
+        calls = _use_numpy_reference_imm(m)
+        ref = _run(frames, 6.5, cfg)
+        assert "predict" in calls and "update" in calls  # the reference really ran
+        ref_out = [ref.tracks_at(t) for t in (6.0, 6.2, 5.9)]
+    assert fast.counters == ref.counters and fast.counters["refilters"] > 0
+    for t, b in zip((6.0, 6.2, 5.9), ref_out):
+        a = fast.tracks_at(t)
+        assert a.k >= 5 and sorted(set(a.track_class.tolist())) == [0, 1]
+        assert np.array_equal(a.track_id, b.track_id)
+        d = a.state - b.state
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        assert np.abs(d).max() <= 1e-9 and np.abs(a.cov - b.cov).max() <= 1e-9
