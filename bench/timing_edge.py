@@ -29,7 +29,7 @@ from sim.walkers import Walkers
 SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
 
 
-def _frames(n_frames: int, seed: int = 0):
+def simulated_frames(n_frames: int, seed: int = 0):
     """(pipeline, [(detections, scan)], captured refine_poses kwargs per frame)."""
     site = load_site(SITE)
     node = site.node("isn1")
@@ -98,7 +98,7 @@ def _scipy_solve(args: dict) -> None:
 
 def rows(quick: bool = False) -> list[dict]:
     n_frames = 3 if quick else 12
-    pipe, inputs, problems = _frames(n_frames)
+    pipe, inputs, problems = simulated_frames(n_frames)
     singles = [_single(pr, p) for pr in problems for p in range(int(pr["n_persons"]))]
     if quick:
         singles = singles[:10]

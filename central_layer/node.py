@@ -46,8 +46,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
+    from sapcope.warmup import warm_central
 
     stop = stop or threading.Event()
+    warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
     loop = PerceptionLoop(site, mode)
     central = site.central
     robot_id = central.robot_id
@@ -102,7 +104,9 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                 if planner is not None and (fresh_frames or since_plan >= plan_period * 3 // 2):
                     last_plan_ns = now
                     fresh = state is not None and (now - state_rx_ns) <= central.robot_state_timeout_s * NS
-                    if fresh and last_ts is not None:
+                    # No node sending = blind: no plan, so the bridge's watchdog stops the bed.
+                    seeing = loop.oldest_capture(now / NS) is not None
+                    if fresh and last_ts is not None and seeing:
                         loop.tick(now / NS)  # apply the frames that just arrived
                         humans = loop.humans(loop.cl.tracks_at(now / NS))  # extrapolated to the plan time
                         oldest = loop.oldest_capture(now / NS)

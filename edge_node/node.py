@@ -23,7 +23,6 @@ import time
 import numpy as np
 
 from edge_node.pipeline import EdgePipeline, NodeFrame
-from edge_node.pose.mle import warmup as warmup_solver
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +81,7 @@ def _stamp_s(ns: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     from sapcope.signals import stop_event
+    from sapcope.warmup import warm_edge
     from sapcope.site_args import add_site_arguments, site_from_args
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     node = site.node(args.node)
     stop = stop_event()
     pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway), (site.robot.length_m, site.robot.width_m))
-    warmup_solver()  # load the compiled pose kernels before the first frame
+    warm_edge()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
     sim_mode = site.perception.detector.backend == "sim"
     seed = args.seed if args.seed is not None else sum(map(ord, node.id))
     period = 1.0 / node.camera_rate_hz

@@ -1,12 +1,16 @@
-"""`python -m sapcope.warmup`: compile (or load from numba's on-disk cache)
-every compiled kernel before any process needs it.
+"""Compile (or load from numba's on-disk cache) every compiled kernel before
+a process needs it: `python -m sapcope.warmup` for all of them, and
+:func:`warm_edge` / :func:`warm_central` at the start of those processes.
 
-numba compiles a kernel the first time its module is imported on a new
-checkout (about a minute on 2 cores) and caches the machine code in the
-package's ``__pycache__`` (or ``NUMBA_CACHE_DIR``). ``make demo`` and
-``make test`` run this first, so the edge nodes and the central layer of the
-demo do not all compile at once while their peers wait; with a warm cache it
-takes a second or two. Docker images run it at build time.
+numba compiles a kernel the first time it is called with new argument types
+(about a minute for all of them on 2 cores) and caches the machine code in
+the package's ``__pycache__`` (or ``NUMBA_CACHE_DIR``). A kernel compiled in
+the middle of a live run stalls its process for seconds, so the warm-ups run
+real work: simulated edge frames through the whole edge pipeline, and
+fusion + tracking steps of synthetic 4-node frames, which call every kernel
+with the argument types of a live run. ``make demo`` and ``make test`` run
+``python -m sapcope.warmup`` first (a few seconds when the cache is warm);
+Docker images run it at build time.
 """
 
 from __future__ import annotations
@@ -15,13 +19,26 @@ import sys
 import time
 
 
+def warm_edge() -> None:
+    """Three simulated frames (10 people, two cameras, LiDAR) through the edge pipeline."""
+    from bench.timing_edge import simulated_frames
+
+    simulated_frames(3)
+
+
+def warm_central() -> None:
+    """Fusion (multi-view MLE) and tracking of synthetic 4-node x 10-person frames."""
+    from bench.timing_fusion import measure
+
+    measure(2)
+
+
 def main() -> int:
     t0 = time.monotonic()
     print("warmup: loading the compiled kernels (the first run on a checkout compiles them, about a minute)",
           file=sys.stderr, flush=True)
-    from edge_node.pose.mle import warmup as warmup_pose
-
-    warmup_pose()
+    warm_edge()
+    warm_central()
     print(f"warmup: done in {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
     return 0
 
