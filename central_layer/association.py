@@ -118,7 +118,7 @@ def cluster_across_nodes(
         cl = np.asarray(cl).reshape(-1)
         if p.shape[0] == 0:
             continue
-        info = _inv2(C)  # (N_k, 2, 2)
+        info = inv2(C)  # (N_k, 2, 2)
         infop = _matvec2(info, p)  # C^-1 p (N_k, 2)
         if nc:
             a = associate(c_pos, c_cov, c_cls[:nc], p, C, cl, gate_chi2=gate_chi2, gate_m=gate_m)
@@ -137,7 +137,7 @@ def cluster_across_nodes(
         c_cls[nc:nc + m] = cl[new]
         nc += m
         # cluster estimate: C = (sum C_i^-1)^-1, p = C sum C_i^-1 p_i
-        c_cov = _inv2(c_info[:nc])
+        c_cov = inv2(c_info[:nc])
         c_pos = _matvec2(c_cov, c_infop[:nc])
     return clusters
 
@@ -150,7 +150,7 @@ def _matvec2(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _inv2(C: np.ndarray) -> np.ndarray:
+def inv2(C: np.ndarray) -> np.ndarray:
     """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
     a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
     det = a * d - b * c

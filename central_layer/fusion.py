@@ -28,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from central_layer.association import cluster_across_nodes
+from central_layer.association import cluster_across_nodes, inv2
 from central_layer.ekf import wrap_angle
 from central_layer.frames import PERSON, ROBOT, Detections, Member, NodeFrame
 from schemas.skeleton import L_HIP, NUM_JOINTS as J, R_HIP
@@ -262,15 +262,6 @@ def multiview_refine(
     return MultiviewResult(joints, valid, ok, position, pc, np.asarray(yaw, float), np.asarray(yaw_var, float))
 
 
-def _inv2(C: np.ndarray) -> np.ndarray:
-    """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
-    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty_like(C)
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
-
-
 def fuse_frames(
     frames: list[NodeFrame],
     stamps: list[float],
@@ -328,8 +319,8 @@ def fuse_frames(
     onehot = np.zeros((N, pos.shape[0]))  # (N clusters, detections)
     onehot[cid, np.arange(pos.shape[0])] = 1.0
     # information-weighted planar fusion per cluster: C = (sum C_k^-1)^-1, p = C sum C_k^-1 p_k
-    info = _inv2(cov)
-    out_C = _inv2((onehot @ info.reshape(-1, 4)).reshape(N, 2, 2))
+    info = inv2(cov)
+    out_C = inv2((onehot @ info.reshape(-1, 4)).reshape(N, 2, 2))
     out_p = np.einsum("nij,nj->ni", out_C, onehot @ np.einsum("nij,nj->ni", info, pos))
     # precision-weighted circular mean of the yaws: atan2(sum w sin, sum w cos), var = 1 / sum w
     w = 1.0 / yvar
