@@ -1,12 +1,10 @@
 """`sapcope demo` as a user runs it: separate processes over Zenoh.
 
-The undelayed main job must complete. With 100 +- 30 ms injected on every
-edge-node link (userspace delay proxy) the system must stay safe and make
-progress; completing is not asserted there: the bed can still reach the end
-wall of the L too late to turn under that delay. The planner's wedge recovery
-(central_layer/planning/recovery.py) backs it out, but 2 of 8 delayed runs
-(seeds 0-7, a loaded 2-core machine, capture->command p99 ~1 s) still timed out
-after repeated recoveries at the 120 s world limit (issue #6 notes).
+The main job must complete the 6-person scenario with 0 collisions, and so
+must the same job with 100 +- 30 ms injected on every edge-node link (userspace
+delay proxy). Under delay the bed can reach the end wall of the L late and
+wedge a corner there; the planner's wedge recovery
+(central_layer/planning/recovery.py) backs it out.
 """
 
 from __future__ import annotations
@@ -45,15 +43,15 @@ def test_demo_completes_the_6_person_scenario(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "trajectory.png").stat().st_size > 10_000
 
 
-def test_demo_with_delayed_edge_links_stays_safe_and_progresses(tmp_path: Path) -> None:
+def test_demo_with_delayed_edge_links_completes_safely(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc, metrics = _demo(out, "--delay-ms", "100", "--jitter-ms", "30")
     print("completed:", metrics["completed"], "latency p50/p99 ms:", metrics["latency_ms_p50"], metrics["latency_ms_p99"])
+    assert metrics["completed"] is True
     assert metrics["collisions"] == 0
     assert metrics["processes_left_behind"] == []
     assert metrics["failure"] is None, metrics["failure"]  # no process died, no demo timeout
-    assert metrics["distance_m"] > 12.0  # the bed drove at least to the turn under delayed perception
     assert metrics["delay_ms"] == 100 and metrics["jitter_ms"] == 30
     assert metrics["latency_ms_p50"] >= 100  # the delay really was on the path
     assert {p.name for p in (out / "logs").iterdir()} >= {"proxy-isn1.log", "proxy-isn2.log", "edge-isn1.log"}
-    assert proc.returncode == (0 if metrics["completed"] else 1)
+    assert proc.returncode == 0
