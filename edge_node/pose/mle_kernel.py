@@ -470,6 +470,21 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
 
 
 @njit(cache=True)
+def adjugate3(S, W):  # pragma: no cover - compiled
+    """W (3, 3) = adj(S), the adjugate of S (3, 3) (S^-1 = adj(S) / det S); returns det S."""
+    W[0, 0] = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
+    W[0, 1] = S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]
+    W[0, 2] = S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]
+    W[1, 0] = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
+    W[1, 1] = S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]
+    W[1, 2] = S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]
+    W[2, 0] = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
+    W[2, 1] = S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]
+    W[2, 2] = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    return S[0, 0] * W[0, 0] + S[0, 1] * W[1, 0] + S[0, 2] * W[2, 0]
+
+
+@njit(cache=True)
 def _add_information(cov, mean, valid, A, b, c, observed):  # pragma: no cover - compiled
     """Add the Gaussians mean (17, 3), cov (17, 3, 3) of the valid joints (17,) to one person's
     A_j += W, b_j += W mu, c += mu^T W mu, W = sym(cov)^-1 by the adjugate,
@@ -483,16 +498,7 @@ def _add_information(cov, mean, valid, A, b, c, observed):  # pragma: no cover -
         for r in range(3):
             for q in range(3):
                 S[r, q] = 0.5 * (cov[j, r, q] + cov[j, q, r])
-        W[0, 0] = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
-        W[0, 1] = S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]
-        W[0, 2] = S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]
-        W[1, 0] = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
-        W[1, 1] = S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]
-        W[1, 2] = S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]
-        W[2, 0] = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
-        W[2, 1] = S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]
-        W[2, 2] = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-        det = S[0, 0] * W[0, 0] + S[0, 1] * W[1, 0] + S[0, 2] * W[2, 0]
+        det = adjugate3(S, W)
         fin = det != 0.0 and np.isfinite(det)
         if fin:
             for r in range(3):
@@ -554,16 +560,7 @@ def centred_form(A, b, c, observed, init, w_unobserved):  # pragma: no cover - c
                     S[r, r] += w_unobserved
                     bb[r] += w_unobserved * init[p, j, r]
                     k[p] += w_unobserved * init[p, j, r] * init[p, j, r]
-            W[0, 0] = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
-            W[0, 1] = S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]
-            W[0, 2] = S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]
-            W[1, 0] = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
-            W[1, 1] = S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]
-            W[1, 2] = S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]
-            W[2, 0] = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
-            W[2, 1] = S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]
-            W[2, 2] = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            det = S[0, 0] * W[0, 0] + S[0, 1] * W[1, 0] + S[0, 2] * W[2, 0]
+            det = adjugate3(S, W)
             for r in range(3):
                 mr = (W[r, 0] * bb[0] + W[r, 1] * bb[1] + W[r, 2] * bb[2]) / det
                 m[p, j, r] = mr
@@ -577,20 +574,10 @@ def inv3_batch(m):  # pragma: no cover - compiled
     m is singular (numpy error model: no exception)."""
     out = np.empty_like(m)
     for i in range(m.shape[0]):
-        a = m[i]
-        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
-        c01 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
-        c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
-        c10 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
-        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
-        c12 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
-        c20 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
-        c21 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
-        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-        det = a[0, 0] * c00 + a[0, 1] * c10 + a[0, 2] * c20
-        out[i, 0, 0], out[i, 0, 1], out[i, 0, 2] = c00 / det, c01 / det, c02 / det
-        out[i, 1, 0], out[i, 1, 1], out[i, 1, 2] = c10 / det, c11 / det, c12 / det
-        out[i, 2, 0], out[i, 2, 1], out[i, 2, 2] = c20 / det, c21 / det, c22 / det
+        det = adjugate3(m[i], out[i])
+        for r in range(3):
+            for q in range(3):
+                out[i, r, q] /= det
     return out
 
 
