@@ -340,29 +340,7 @@ def imm_predict(xs, Ps, mu, dt, rates, noise, small_turn, c_floor, expm_order,
             # mixed initial condition of model j
             for i in range(M):
                 col[i] = w[i, j]
-            ref = xs[k, _argmax(col), 2]
-            for a in range(5):
-                x0[a] = 0.0
-            for i in range(M):
-                for a in range(5):
-                    d = wrap_angle(xs[k, i, 2] - ref) if a == 2 else xs[k, i, a]
-                    x0[a] += w[i, j] * d
-            x0[2] = wrap_angle(x0[2] + ref)
-            for a in range(5):
-                for b in range(5):
-                    P0[a, b] = 0.0
-            for i in range(M):
-                for a in range(5):
-                    for b in range(5):
-                        P0[a, b] += w[i, j] * Ps[k, i, a, b]
-            for i in range(M):
-                for a in range(5):
-                    dd[a] = xs[k, i, a] - x0[a]
-                dd[2] = wrap_angle(dd[2])
-                for a in range(5):
-                    for b in range(5):
-                        P0[a, b] += w[i, j] * dd[a] * dd[b]
-            _symmetrize(P0)
+            _combine_one(xs[k], Ps[k], col, x0, P0, dd)  # the same combination, weights w[:, j]
             # prediction of model j: x' = f(x0), P' = F P0 F^T + Q(x0)
             c0, s0 = math.cos(x0[2]), math.sin(x0[2])
             _model_step(x0, c0, s0, dt, noise[j, 3], small_turn, out_xs[k, j], F)
