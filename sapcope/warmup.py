@@ -27,10 +27,12 @@ def warm_edge() -> None:
 
 
 def warm_central() -> None:
-    """Fusion (multi-view MLE) and tracking of synthetic 4-node x 10-person frames."""
+    """Fusion (multi-view MLE) and tracking of synthetic 4-node x 10-person frames, and MPC steps."""
     from bench.timing_fusion import measure
+    from bench.timing_mpc import measure as measure_mpc
 
     measure(2)
+    measure_mpc(6, 3)
 
 
 def main() -> int:

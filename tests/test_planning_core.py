@@ -13,7 +13,7 @@ from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField, convexified_cost
 from central_layer.planning.reference import Route
-from schemas.config.planning import MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.planning import MPCConfig, OSQPSettings, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
 
 L_F = L_R = 1.2
@@ -159,7 +159,8 @@ def test_route_straight_then_turn_with_speed_profile():
 
 
 def test_qp_is_convex_and_matches_data_layout():
-    robot, cfg, ps = RobotConfig(), MPCConfig(), PSFieldConfig()
+    # a cold start needs more than the real-time budget (test_planning_qp_kernel covers that): solve it out
+    robot, cfg, ps = RobotConfig(), MPCConfig(osqp=OSQPSettings(max_iter=20000)), PSFieldConfig()
     geom = HallwayGeometry.from_config(HallwayConfig())
     mpc = SocialMPC(robot, cfg, PersonalSpaceField(ps.s_xx, ps.s_yy, ps.k), geom, cfg.ps_weight)
     route = Route.from_waypoints([[1.5, 0], [14.25, 0], [14.25, 8.5]], turn_radius=2.5, v_ref=0.55, accel=0.25,

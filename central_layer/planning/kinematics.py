@@ -12,11 +12,11 @@ import numpy as np
 
 # The paper's model is singular at |d| = pi/2 (tan); it is evaluated with the
 # steering clipped this far inside +-pi/2 so that it stays finite.
-_STEER_EPS = 1e-3
+STEER_EPS = 1e-3
 
 
 def _clip_steer(d: np.ndarray) -> np.ndarray:
-    return np.clip(d, -np.pi / 2 + _STEER_EPS, np.pi / 2 - _STEER_EPS)
+    return np.clip(d, -np.pi / 2 + STEER_EPS, np.pi / 2 - STEER_EPS)
 
 
 def no_slip_residual(u: np.ndarray) -> np.ndarray:

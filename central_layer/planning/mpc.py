@@ -20,6 +20,10 @@ from the current state: a real-time-iteration SQP) and solved once.
 
 OSQP is set up once; every step only the data vectors (P.x, A.x, q, l, u) change and are
 written straight into the fixed CSC pattern through index maps computed at construction.
+The rollout, J1 and the clearance rows are compiled (`qp_kernel`). Each step has a real-time
+budget of ``osqp.max_iter`` ADMM iterations: a step that spends it hands its dual to the next
+step's nearly equal QP (so hard QPs converge over a few steps instead of stalling one) and its
+iterate is used only if its constraint violation is within ``osqp.accept_prim_res``.
 """
 
 from __future__ import annotations
@@ -32,14 +36,17 @@ import osqp
 import scipy.sparse as sp
 
 from central_layer.planning import kinematics as kin
+from central_layer.planning import qp_kernel
 from central_layer.planning.geometry import HallwayGeometry, wrap_angle, footprint_border_points, footprint_corners_body
-from central_layer.planning.ps_field import convexified_cost
+from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from schemas.config.planning import MPCConfig, RobotConfig
 
 INF = 1e30
 # Second-order remainder of h(u) over one plan's input changes (|dv| <= 0.2 m/s, |dd| <= 0.03 rad
 # around the nominal) is below 0.005 m/s; this margin keeps the true |h(u)| within the bound.
 NO_SLIP_MARGIN = 0.01
+# Only humans whose footprint distance is below this are constrained (the others' rows are inactive).
+HUMAN_ACTIVE_RANGE_M = 3.0
 _TRIU = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
@@ -94,9 +101,11 @@ class SocialMPC:
         Np, Nc = cfg.n_p, cfg.n_c
         self.Np, self.Nc = Np, Nc
         self.l_f, self.l_r, self.t_s = robot.l_f, robot.l_r, cfg.t_s
-        self.body_pts = footprint_border_points(robot.length_m, robot.width_m, robot.footprint_spacing_m)
+        self.body_pts = np.ascontiguousarray(
+            footprint_border_points(robot.length_m, robot.width_m, robot.footprint_spacing_m), dtype=float)
         self.corners = footprint_corners_body(robot.length_m, robot.width_m)
         self.vertices = hallway.inner_corners
+        self._field_kind, self._field_params = _field_kernel_args(field)
         reach = max(getattr(field, "s_xx", 0.0), getattr(field, "sigma", 0.0), getattr(field, "s_yy", 0.0))
         self.field_cutoff = reach * np.sqrt(2.0 * np.log(1e3)) + 0.5 * np.hypot(robot.length_m, robot.width_m)
         V = len(self.vertices)
@@ -237,7 +246,7 @@ class SocialMPC:
         self.solver.setup(
             P, q, A, l, u, verbose=False, warm_starting=True, polishing=o.polish, eps_abs=o.eps_abs,
             eps_rel=o.eps_rel, max_iter=o.max_iter, adaptive_rho=o.adaptive_rho, rho=o.rho,
-            check_termination=o.check_termination,
+            adaptive_rho_interval=o.adaptive_rho_interval, check_termination=o.check_termination,
         )
         self._z = None
         self._y = None
@@ -269,26 +278,18 @@ class SocialMPC:
         ubar = self.nominal_inputs(u_prev, u_guess)
         ubar = np.clip(ubar, u_lo, self.u_max)
         # ---- linearise: nominal rollout + analytic Jacobians ----
-        u_steps = ubar[self.iu]                                   # (Np,4)
-        xbar = kin.rollout(x0, u_steps, self.l_f, self.l_r, self.t_s)
-        _, A, B = kin.linearise(xbar[:-1], u_steps, self.l_f, self.l_r, self.t_s)
+        u_steps = np.ascontiguousarray(ubar[self.iu])             # (Np,4)
+        xbar, A, B = self.linearised_rollout(x0, u_steps)
         t1 = time.perf_counter()
         # ---- build ----
         xs = xbar[1:]                                             # (Np,3) nominal x_1..x_Np
         c, s = np.cos(xs[:, 2]), np.sin(xs[:, 2])
-        bx, by = self.body_pts[:, 0], self.body_pts[:, 1]
-        pts = np.stack([xs[:, 0:1] + c[:, None] * bx - s[:, None] * by,
-                        xs[:, 1:2] + s[:, None] * bx + c[:, None] * by], -1)       # (Np,M,2)
-        jac = np.zeros(pts.shape[:2] + (2, 3))
-        jac[..., 0, 0] = 1.0
-        jac[..., 1, 1] = 1.0
-        jac[..., 0, 2] = -(s[:, None] * bx + c[:, None] * by)
-        jac[..., 1, 2] = c[:, None] * bx - s[:, None] * by
-        hp = np.asarray(humans_pred, dtype=float).reshape(Np, -1, 3)
-        # humans whose field stays below ~1e-3 on the footprint over the whole horizon add nothing
-        far = np.min(np.linalg.norm(hp[..., :2] - xs[:, None, 0:2], axis=-1), axis=0) > self.field_cutoff
-        hp_near = hp[:, ~far] if far.any() else hp
-        _, g_ps, H_ps = convexified_cost(self.field, pts, jac, hp_near, self.field_weight)
+        hp = np.ascontiguousarray(humans_pred, dtype=float).reshape(Np, -1, 3)
+        # J1 convexified (ps_field.convexified_cost on the footprint border points); humans whose
+        # field stays below ~1e-3 on the footprint over the whole horizon (beyond field_cutoff) add nothing
+        g_ps, H_ps = np.empty((Np, 3)), np.empty((Np, 3, 3))
+        qp_kernel.field_gauss_newton(xs, self.body_pts, hp, self._field_kind, self._field_params,
+                                     self.field_weight, self.field_cutoff, g_ps, H_ps)
 
         Px = self.px_base.copy()
         Px[self.p_px] = self.px_state_const[None] + H_ps[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
@@ -375,7 +376,7 @@ class SocialMPC:
             rv = self.rows["vtx"]
             u[rv:rv + V * Np] = np.where(near, rhs_v, INF).ravel()
         if self.Hc and hp.shape[1]:
-            self._human_rows(xs, c, s, hp, Ax, u)
+            self._human_rows(xs, hp, Ax, u)
         t2 = time.perf_counter()
         # ---- update + warm start ----
         self.solver.update(q=q, l=l, u=u, Px=Px, Ax=Ax)
@@ -393,13 +394,18 @@ class SocialMPC:
         self._last_qp = (Px, q, Ax, l, u)
         status = str(res.info.status)
         z = res.x
-        solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and z is not None and np.isfinite(z).all()
+        finite = z is not None and np.isfinite(z).all() and np.isfinite(res.y).all()
+        st = res.info.status_val
+        # Real-time budget: an iterate that ran out of max_iter seeds the next step's (nearly equal) QP
+        # through its dual, and is used now only if it violates no constraint by more than accept_prim_res.
+        out_of_budget = st in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        solved = finite and (st == osqp.SolverStatus.OSQP_SOLVED
+                             or (out_of_budget and res.info.prim_res <= cfg.osqp.accept_prim_res))
+        self._y = res.y.copy() if finite and (solved or out_of_budget) else None
         if solved:
-            self._y = res.y.copy()
             u_seq = np.clip(z[self.nx:self.nx + self.nu].reshape(Nc, 4), u_lo, self.u_max)
-            x_pred = kin.rollout(x0, u_seq[self.iu], self.l_f, self.l_r, self.t_s)
+            x_pred = self.linearised_rollout(x0, np.ascontiguousarray(u_seq[self.iu]))[0]
         else:
-            self._y = None
             u_seq = ubar
             x_pred = xbar
         t5 = time.perf_counter()
@@ -419,47 +425,23 @@ class SocialMPC:
         lo[:2] = np.maximum(-self.u_max[:2], min(lo[0], -(reverse_speed + self.cfg.speed_margin)))
         return lo
 
-    def _human_rows(self, xs, c, s, hp, Ax, u) -> None:
-        """-grad d . x - e_k <= -(r_h + c_min) + dbar - grad d . xbar  for the nearest Hc humans per step.
-
-        d = signed distance rectangle border -> human centre; in the body frame b = R^T (h - p),
-        outside: d = |b - clamp(b)|, n_b = (b - clamp(b)) / d; inside: d = max(|b_x| - a, |b_y| - w/2)
-        along that face's normal. grad_p d = -R n_b, d d/d psi = n_b . (b_y, -b_x).
-        """
-        Np, Hc = self.Np, self.Hc
-        ha, hw = 0.5 * self.robot.length_m, 0.5 * self.robot.width_m
-        d0 = hp[..., :2] - xs[:, None, 0:2]                                    # (Np,H,2)
-        dist0 = np.linalg.norm(d0, axis=-1)
-        order = np.argsort(dist0, axis=1)[:, :Hc]
-        hsel = np.take_along_axis(d0, order[..., None], axis=1)               # (Np,h,2)
-        cN, sN = c[:, None], s[:, None]
-        bx = cN * hsel[..., 0] + sN * hsel[..., 1]
-        by = -sN * hsel[..., 0] + cN * hsel[..., 1]
-        cx, cy = np.clip(bx, -ha, ha), np.clip(by, -hw, hw)
-        dx, dy = bx - cx, by - cy
-        out = np.hypot(dx, dy)
-        inside = out < 1e-9
-        ex, ey = np.abs(bx) - ha, np.abs(by) - hw
-        fx = ex > ey
-        nbx = np.where(inside, np.where(fx, np.sign(bx + 1e-12), 0.0), dx / np.maximum(out, 1e-9))
-        nby = np.where(inside, np.where(fx, 0.0, np.sign(by + 1e-12)), dy / np.maximum(out, 1e-9))
-        dbar = np.where(inside, np.maximum(ex, ey), out)
-        gX = -(cN * nbx - sN * nby)
-        gY = -(sN * nbx + cN * nby)
-        gP = nbx * by - nby * bx
-        grad = np.stack([gX, gY, gP], -1)                                      # (Np,h,3)
-        need = self.robot.human_radius_m + self.cfg.human_clearance_m
-        rhs = -need + dbar - np.einsum("khi,ki->kh", grad, xs)
-        # only humans that matter (within 3 m of the footprint) are constrained; others inactive
-        rhs = np.where(dbar < 3.0, rhs, INF)
-        h = hsel.shape[1]
-        vals = np.zeros((Np, Hc, 3))
-        vals[:, :h] = -grad
+    def _human_rows(self, xs, hp, Ax, u) -> None:
+        """Clearance rows of the nearest Hc humans per step (`qp_kernel.human_clearance_rows`)."""
+        vals, ub = np.empty((self.Np, self.Hc, 3)), np.empty((self.Np, self.Hc))
+        qp_kernel.human_clearance_rows(xs, hp, 0.5 * self.robot.length_m, 0.5 * self.robot.width_m,
+                                       self.robot.human_radius_m + self.cfg.human_clearance_m,
+                                       HUMAN_ACTIVE_RANGE_M, INF, vals, ub)
         Ax[self.a_hum] = vals
-        ub = np.full((Np, Hc), INF)
-        ub[:, :h] = rhs
         rh = self.rows["hum"]
-        u[rh:rh + Hc * Np] = ub.ravel()
+        u[rh:rh + self.Hc * self.Np] = ub.ravel()
+
+    def linearised_rollout(self, x0: np.ndarray, u_steps: np.ndarray):
+        """Nominal rollout from x0 ``(3,)`` under u_steps ``(N_p, 4)`` and the Jacobians along it:
+        (xbar ``(N_p + 1, 3)``, A ``(N_p, 3, 3)``, B ``(N_p, 3, 4)``) (`qp_kernel.linearised_rollout`)."""
+        n = len(u_steps)
+        xbar, A, B = np.empty((n + 1, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 4))
+        qp_kernel.linearised_rollout(x0, u_steps, self.l_f, self.l_r, self.t_s, kin.STEER_EPS, xbar, A, B)
+        return xbar, A, B
 
     def qp_matrices(self):
         """The last QP as scipy matrices (P upper triangle, q, A, l, u) for tests and benchmarks."""
@@ -471,3 +453,53 @@ class SocialMPC:
         A = self.A0.copy()
         A.data = Ax.copy()
         return P, q.copy(), A, l.copy(), u.copy()
+
+
+def _field_kernel_args(field) -> tuple[int, np.ndarray]:
+    """(kind, params ``(3,)``) of a human field for `qp_kernel.field_gauss_newton`."""
+    if isinstance(field, PersonalSpaceField):
+        return qp_kernel.FIELD_ASYMMETRIC, np.array([field.s_xx, field.s_yy, field.k], float)
+    if isinstance(field, SymmetricField):
+        return qp_kernel.FIELD_SYMMETRIC, np.array([field.sigma, 0.0, 0.0], float)
+    raise TypeError(f"unsupported human field {type(field).__name__}: expected PersonalSpaceField or SymmetricField")
+
+
+def human_clearance_rows_reference(xs, hp, half_length, half_width, need, Hc):
+    """Numpy reference of `qp_kernel.human_clearance_rows`: (vals ``(K, Hc, 3)``, ub ``(K, Hc)``).
+
+    -grad d . x - e_k <= -need + dbar - grad d . xbar  for the nearest Hc humans per step.
+    d = signed distance rectangle border -> human centre; in the body frame b = R^T (h - p),
+    outside: d = |b - clamp(b)|, n_b = (b - clamp(b)) / d; inside: d = max(|b_x| - a, |b_y| - w/2)
+    along that face's normal. grad_p d = -R n_b, d d/d psi = n_b . (b_y, -b_x).
+    xs ``(K, 3)``, hp ``(K, H, 3)``.
+    """
+    ha, hw = half_length, half_width
+    c, s = np.cos(xs[:, 2]), np.sin(xs[:, 2])
+    d0 = hp[..., :2] - xs[:, None, 0:2]                                    # (K,H,2)
+    dist0 = np.linalg.norm(d0, axis=-1)
+    order = np.argsort(dist0, axis=1)[:, :Hc]
+    hsel = np.take_along_axis(d0, order[..., None], axis=1)               # (K,h,2)
+    cN, sN = c[:, None], s[:, None]
+    bx = cN * hsel[..., 0] + sN * hsel[..., 1]
+    by = -sN * hsel[..., 0] + cN * hsel[..., 1]
+    cx, cy = np.clip(bx, -ha, ha), np.clip(by, -hw, hw)
+    dx, dy = bx - cx, by - cy
+    out = np.hypot(dx, dy)
+    inside = out < 1e-9
+    ex, ey = np.abs(bx) - ha, np.abs(by) - hw
+    fx = ex > ey
+    nbx = np.where(inside, np.where(fx, np.sign(bx + 1e-12), 0.0), dx / np.maximum(out, 1e-9))
+    nby = np.where(inside, np.where(fx, 0.0, np.sign(by + 1e-12)), dy / np.maximum(out, 1e-9))
+    dbar = np.where(inside, np.maximum(ex, ey), out)
+    gX = -(cN * nbx - sN * nby)
+    gY = -(sN * nbx + cN * nby)
+    gP = nbx * by - nby * bx
+    grad = np.stack([gX, gY, gP], -1)                                      # (K,h,3)
+    rhs = -need + dbar - np.einsum("khi,ki->kh", grad, xs)
+    rhs = np.where(dbar < HUMAN_ACTIVE_RANGE_M, rhs, INF)
+    K, h = xs.shape[0], hsel.shape[1]
+    vals = np.zeros((K, Hc, 3))
+    vals[:, :h] = -grad
+    ub = np.full((K, Hc), INF)
+    ub[:, :h] = rhs
+    return vals, ub

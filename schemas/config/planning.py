@@ -83,9 +83,25 @@ class OSQPSettings(Section):
 
     eps_abs: float = Field(1e-3, gt=0, le=1e-1, description="Absolute tolerance.")
     eps_rel: float = Field(1e-3, gt=0, le=1e-1, description="Relative tolerance.")
-    max_iter: int = Field(4000, ge=10, le=100000, description="Maximum ADMM iterations.")
+    max_iter: int = Field(
+        300, ge=10, le=100000,
+        description="ADMM iterations per planner step (the real-time budget; ~20 us each for the bed's QP). "
+        "A step that spends it continues from its iterate at the next step (dual warm start) and uses the "
+        "iterate now only if it meets accept_prim_res.",
+    )
+    accept_prim_res: float = Field(
+        0.005, gt=0, le=0.1,
+        description="An iterate that ran out of max_iter is used when its constraint violation "
+        "(OSQP's primal residual, inf-norm, in the constraints' units) is at most this; else the "
+        "planner falls back to its shifted previous plan. 0.005 keeps the no-slip margin.",
+    )
     polish: bool = Field(False, description="Solution polishing (costs an extra factorisation).")
     adaptive_rho: bool = Field(True, description="Adapt the ADMM step size rho.")
+    adaptive_rho_interval: int = Field(
+        50, ge=0, le=10000,
+        description="Iterations between rho updates (0: OSQP picks it from its setup time, which makes the "
+        "iteration counts depend on the machine's load).",
+    )
     rho: float = Field(0.1, gt=0, description="Initial ADMM step size.")
     check_termination: int = Field(10, ge=1, description="Check termination every this many iterations.")
 
