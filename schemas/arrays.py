@@ -38,6 +38,22 @@ def all_finite(values: np.ndarray) -> bool:
     return math.isfinite(np.dot(flat, flat)) or bool(np.isfinite(flat).all())
 
 
+def run_finite(block: bytes, dtype: np.dtype, start: int, count: int) -> bool:
+    """Whether the ``count`` little-endian floats of ``dtype`` (``<f4`` or
+    ``<f8``) at byte ``start`` of ``block`` hold no NaN or infinity.
+
+    A float is NaN or infinite iff its exponent bits are all ones. Its last
+    byte holds the sign and the top 7 exponent bits, so that byte is 0x7F or
+    0xFF for every NaN and infinity, and for a finite value only when
+    |x| >= 2**1009 (float64) or 2**127 (float32). So when the strided slice
+    of last bytes (one C loop, no numpy) has neither byte, every value is
+    finite; otherwise ``np.isfinite`` decides.
+    """
+    size = dtype.itemsize
+    top = block[start + size - 1 : start + count * size : size]
+    return not (0x7F in top or 0xFF in top) or bool(np.isfinite(np.ndarray((count,), dtype, block, start)).all())
+
+
 @dataclass(frozen=True)
 class ArraySpec:
     dtype: np.dtype

@@ -10,11 +10,12 @@ where the table is a msgpack array of ``[name, dtype code, shape]`` entries
 and the data is the raw little-endian bytes of every array, in table order.
 The encoder orders the arrays by item size (largest first), then dtype, so
 every array is aligned to its item size and the float arrays of one dtype
-are one contiguous run whose finiteness is one reduction. Decoding is a
-zero-copy view per array (decoded arrays are read-only views of the
-payload); a table seen before is parsed and checked once
-(:class:`Layout` is memoised by its bytes), which is what makes steady
-traffic cheap.
+are one contiguous run whose finiteness is one check. Decoding makes
+no copy of the data (decoded arrays are read-only views of the block): a
+table seen before is parsed and checked once (:class:`Layout` is memoised
+by its bytes) into a numpy structured dtype with one field per array at its
+offset, so one record view of the block yields every array in one C call,
+which is what makes steady traffic cheap.
 
 Decoding checks, in order: payload size, msgpack well-formedness, the array
 table against the bytes, the schema name and major version, then the message
@@ -26,14 +27,15 @@ finiteness). Every failure raises :class:`DecodeError` with a stable
 from __future__ import annotations
 
 import math
-from itertools import repeat
+import threading
+from operator import attrgetter, itemgetter
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
 import pydantic
 
-from schemas.arrays import all_finite
+from schemas.arrays import run_finite
 from schemas.errors import DecodeError, EncodeError
 
 ARRAY_BLOCK_EXT = 2
@@ -57,12 +59,16 @@ class Layout:
 
     ``names[i]`` is an array of ``dtypes[i]`` and ``shapes[i]`` that starts
     ``offsets[i]`` bytes into the block (the ext data, table included);
-    ``float_runs`` are ``(shape, dtype, offset)`` views spanning consecutive
-    float arrays of one dtype (one finiteness reduction each); ``size`` is the
-    size the block must have.
+    ``float_runs`` are ``(count, dtype, offset)`` spans of consecutive
+    float arrays of one dtype (one finiteness check each); ``size`` is the
+    size the block must have. ``record`` is a structured dtype of itemsize
+    ``size`` whose field ``names[i]`` is the subarray ``(dtypes[i],
+    shapes[i])`` at ``offsets[i]`` (None if numpy cannot lay it out, which
+    only a table far larger than any payload can cause), and ``fields`` maps
+    a 0-d record to the tuple of its fields in table order.
     """
 
-    __slots__ = ("names", "dtypes", "shapes", "offsets", "float_runs", "size", "data_bytes")
+    __slots__ = ("names", "dtypes", "shapes", "offsets", "float_runs", "size", "data_bytes", "record", "fields")
 
     def __init__(self, table_bytes: bytes) -> None:
         try:
@@ -104,9 +110,15 @@ class Layout:
         self.dtypes = tuple(dtypes)
         self.shapes = tuple(shapes)
         self.offsets = tuple(offsets)
-        self.float_runs = tuple(((count,), dtype, start) for dtype, start, count in runs if count)
+        self.float_runs = tuple((count, dtype, start) for dtype, start, count in runs if count)
         self.size = offset
         self.data_bytes = offset - base
+        try:
+            self.record = np.dtype({"names": names, "formats": list(zip(dtypes, shapes)),
+                                    "offsets": offsets, "itemsize": offset})
+        except (ValueError, TypeError, OverflowError):
+            self.record = None
+        self.fields = _getter(self.names)
 
 
 class ArrayBlock:
@@ -150,20 +162,30 @@ def _unpack_block(code: int, data: bytes) -> ArrayBlock:
             f"array block holds {size - layout.size + layout.data_bytes} bytes of data "
             f"but its table describes {layout.data_bytes}",
         )
-    view = np.ndarray
-    arrays = dict(zip(layout.names, map(view, layout.shapes, layout.dtypes, repeat(data), layout.offsets)))
-    finite = all(all_finite(view(shape, dtype, data, start)) for shape, dtype, start in layout.float_runs)
+    if layout.record is None:
+        raise DecodeError("bad_shape", "the array table cannot be laid out as numpy arrays")
+    arrays = dict(zip(layout.names, layout.fields(np.ndarray((), layout.record, data))))
+    finite = all([run_finite(data, dtype, start, count) for count, dtype, start in layout.float_runs])
     return ArrayBlock(arrays, layout, finite)
+
+
+def _getter(names: tuple[str, ...]) -> Any:
+    """A function of a mapping returning the tuple of its values at ``names``."""
+    if len(names) == 1:
+        one = itemgetter(names[0])
+        return lambda record: (one(record),)
+    return itemgetter(*names) if names else (lambda record: ())
 
 
 class _BlockPlan:
     """How to write the array block of one (names, dtypes, shapes) layout:
-    ``order`` lists the arrays' indices in block order, ``wire_dtypes`` the
-    little-endian dtype each travels as (in that order), and ``prefix`` is
-    everything before the data: the msgpack ext header, the table size, the
-    table and its padding."""
+    ``ordered`` puts a message's arrays (in field order) in block order,
+    ``wire_dtypes`` is the little-endian dtype each travels as (in block
+    order), ``converts`` whether any array must change byte order, and
+    ``prefix`` is everything before the data: the msgpack ext header, the
+    table size, the table and its padding."""
 
-    __slots__ = ("order", "wire_dtypes", "converts", "prefix")
+    __slots__ = ("ordered", "wire_dtypes", "converts", "prefix")
 
     def __init__(self, names: tuple[str, ...], dtypes: tuple[np.dtype, ...], shapes: tuple[tuple[int, ...], ...]):
         wire_dtypes = []
@@ -175,33 +197,37 @@ class _BlockPlan:
                 raise EncodeError(f"{name}: arrays of more than {MAX_NDIM} dimensions cannot travel ({len(shape)})")
             wire_dtypes.append(wire)
         # stable: arrays of one dtype stay in field order
-        self.order = tuple(sorted(range(len(names)), key=lambda i: _ORDER[wire_dtypes[i]]))
-        self.wire_dtypes = tuple(wire_dtypes[i] for i in self.order)
-        self.converts = any(dtypes[i] != wire_dtypes[i] for i in self.order)
-        table = msgpack.packb([[names[i], _CODE_OF[wire_dtypes[i]], shapes[i]] for i in self.order])
+        order = tuple(sorted(range(len(names)), key=lambda i: _ORDER[wire_dtypes[i]]))
+        self.ordered = _getter(order)
+        self.wire_dtypes = tuple(wire_dtypes[i] for i in order)
+        self.converts = any(dtypes[i] != wire_dtypes[i] for i in order)
+        table = msgpack.packb([[names[i], _CODE_OF[wire_dtypes[i]], shapes[i]] for i in order])
         head = len(table).to_bytes(4, "little") + table
         head += bytes(_aligned(len(head)) - len(head))
-        size = len(head) + sum(math.prod(shapes[i]) * wire_dtypes[i].itemsize for i in self.order)
+        size = len(head) + sum(math.prod(shapes[i]) * wire_dtypes[i].itemsize for i in order)
         self.prefix = _ext_prefix(size) + head
 
 
-_PLANS: dict[tuple, _BlockPlan] = {}  # (names, dtypes, shapes) -> plan (memo)
+_PLANS: dict[tuple, _BlockPlan] = {}  # (*names, *dtypes, *shapes) -> plan (memo)
+_DTYPE_OF = attrgetter("dtype")
+_SHAPE_OF = attrgetter("shape")
 
 
-def _array_block(names: list[str], arrays: list[np.ndarray]) -> list[Any]:
-    """The array block as buffers to join: the plan's prefix, then each
-    array's own buffer (copied once, by the final join)."""
-    key = (tuple(names), tuple([a.dtype for a in arrays]), tuple([a.shape for a in arrays]))
+def _array_block(names: list[str], arrays: list[np.ndarray]) -> tuple[bytes, list[np.ndarray]]:
+    """The array block as its prefix and the arrays to write after it, in
+    block order and wire byte order (not necessarily C-contiguous)."""
+    n = len(names)
+    key = (*names, *map(_DTYPE_OF, arrays), *map(_SHAPE_OF, arrays))
     plan = _PLANS.get(key)
     if plan is None:
-        plan = _BlockPlan(*key)
+        plan = _BlockPlan(key[:n], key[n : 2 * n], key[2 * n :])
         if len(_PLANS) >= _MAX_LAYOUTS:
             _PLANS.clear()
         _PLANS[key] = plan
-    ordered = [arrays[i] for i in plan.order]
-    if plan.converts or not all(a.flags.c_contiguous for a in ordered):
+    ordered = plan.ordered(arrays)
+    if plan.converts:
         ordered = [np.ascontiguousarray(a, dtype) for a, dtype in zip(ordered, plan.wire_dtypes)]
-    return [plan.prefix, *ordered]
+    return plan.prefix, ordered
 
 
 def _aligned(size: int) -> int:
@@ -234,6 +260,16 @@ def _map_header(n: int) -> bytes:
     return b"\xde" + n.to_bytes(2, "big")
 
 
+_PACKERS = threading.local()  # a msgpack Packer per thread (packb would make one per call)
+
+
+def _pack(value: Any) -> bytes:
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(default=_default, use_bin_type=True)
+    return packer.pack(value)
+
+
 def encode_map(fields: dict[str, Any]) -> bytes:
     """Encode a map of fields as a wire payload: top-level numpy arrays go
     into the array block, everything else is a msgpack value. The building
@@ -248,12 +284,15 @@ def encode_map(fields: dict[str, Any]) -> bytes:
             arrays.append(value)
         else:
             scalars[name] = value
-    packed = msgpack.packb(scalars, default=_default, use_bin_type=True)
+    packed = _pack(scalars)
     if arrays:
-        skip = 1 if len(scalars) < 16 else 3  # packb's own map header
-        payload = b"".join(
-            [_map_header(len(scalars) + 1), packed[skip:], _ARRAYS_KEY_PACKED, *_array_block(names, arrays)]
-        )
+        prefix, ordered = _array_block(names, arrays)
+        parts = [_map_header(len(scalars) + 1), packed[1 if len(scalars) < 16 else 3 :],  # drop packed's map header
+                 _ARRAYS_KEY_PACKED, prefix]
+        try:
+            payload = b"".join([*parts, *ordered])  # the one copy of the data
+        except TypeError:  # join takes only C-contiguous arrays
+            payload = b"".join([*parts, *map(np.ascontiguousarray, ordered)])
     else:
         payload = packed
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -267,20 +306,18 @@ def encode(message: pydantic.BaseModel, **header: Any) -> bytes:
     copying the message). The header always carries the class's schema name
     and version. Raises EncodeError when the result exceeds MAX_PAYLOAD_BYTES.
     """
-    stamp = message.header  # type: ignore[attr-defined]
+    stamp = message.header.__dict__  # type: ignore[attr-defined]
     head = {
         "schema": message.SCHEMA,  # type: ignore[attr-defined]
         "version": message.VERSION,  # type: ignore[attr-defined]
-        "source": stamp.source,
-        "seq": stamp.seq,
-        "capture_ns": stamp.capture_ns,
-        "send_ns": stamp.send_ns,
+        "source": stamp["source"],
+        "seq": stamp["seq"],
+        "capture_ns": stamp["capture_ns"],
+        "send_ns": stamp["send_ns"],
+        **header,
     }
-    head.update(header)
-    fields = dict(message.__dict__)
-    fields["header"] = head
     try:
-        return encode_map(fields)
+        return encode_map({**message.__dict__, "header": head})
     except EncodeError as exc:
         raise EncodeError(f"{type(message).__name__}: {exc}") from None
 

@@ -185,14 +185,17 @@ def _non_finite_field(cls: type[Message], arrays: dict[str, np.ndarray]) -> str:
 def _check_index(values: np.ndarray, sizes: tuple[int, ...], what: str, into: tuple[str, ...]) -> None:
     """Column ``j`` of the int32 ``values (n, len(sizes))`` must index 0..sizes[j]-1.
 
-    Viewed as uint32 a negative index is >= 2**31, so one column-wise max
-    finds both kinds of bad index.
+    Read as uint32 a negative index is >= 2**31, so the maximum of each
+    column finds both kinds of bad index. The columns are strided slices of
+    the values' bytes cast to uint32, and ``max`` runs over those: no numpy
+    reduction, whose set-up dominates for a few dozen values.
     """
     if not values.size:
         return
-    high = np.maximum.reduce(values.view(np.uint32), axis=0)
+    k = len(sizes)
+    flat = memoryview(values.tobytes()).cast("I")  # row-major: column j is flat[j::k]
     for j, (size, name) in enumerate(zip(sizes, into)):
-        if high[j] >= size:
+        if max(flat[j::k]) >= size:
             column = values[:, j]
             raise ValueError(f"{what}[:, {j}] must index {name} (0..{size - 1}), "
                              f"got values in [{column.min()}, {column.max()}]")

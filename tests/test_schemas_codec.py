@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bench.samples import node_detections
-from schemas.arrays import all_finite
+from schemas.arrays import all_finite, run_finite
 from schemas.codec import ARRAY_BLOCK_EXT, ARRAYS_KEY, MAX_PAYLOAD_BYTES, decode, encode, encode_map, peek_header
 from schemas.errors import DecodeError, EncodeError
 from schemas.messages import MESSAGE_TYPES, Header, NodeDetections, PlanCommand, RobotState
@@ -206,3 +206,20 @@ def test_finiteness_check_finds_any_nan_or_infinity_and_accepts_huge_finite_valu
     with np.errstate(over="ignore"):  # x . x overflows: the element-wise fallback decides
         assert all_finite(np.array([1e200, -1e300]))
         assert not all_finite(np.array([1e200, np.nan]))
+
+
+def test_run_finiteness_on_raw_bytes_finds_any_nan_or_infinity_and_accepts_huge_finite_values() -> None:
+    for code in ("<f8", "<f4"):
+        dtype = np.dtype(code)
+        huge = np.finfo(dtype).max  # its last byte is 0x7F: decided element-wise
+        for n in (1, 17, 1000):
+            for i in (0, n // 2, n - 1):
+                for bad in (np.nan, np.inf, -np.inf, -np.nan):
+                    x = np.ones(n, dtype)
+                    x[i] = bad
+                    block = bytes(8) + x.tobytes() + bytes(8)
+                    assert not run_finite(block, dtype, 8, n), (code, n, i, bad)
+                x = np.full(n, -2.5, dtype)
+                x[i] = -huge if i % 2 else huge
+                assert run_finite(bytes(16) + x.tobytes(), dtype, 16, n), (code, n, i)
+        assert run_finite(b"", dtype, 0, 0)
