@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from central_layer import fusion_kernel as _kernel
+
 _BIG = 1.0e9
 
 
@@ -41,7 +43,7 @@ def mahalanobis_cost(pa: np.ndarray, Ca: np.ndarray, pb: np.ndarray, Cb: np.ndar
     c = Ca[:, None, 1, 0] + Cb[None, :, 1, 0]
     d = Ca[:, None, 1, 1] + Cb[None, :, 1, 1]
     det = a * d - b * c
-    det = np.where(det > 1e-18, det, 1e-18)
+    det = np.where(det > _kernel.DET_FLOOR, det, _kernel.DET_FLOOR)
     # S^-1 = [[d, -b], [-c, a]] / det
     dx = pa[:, None, 0] - pb[None, :, 0]  # (N, M)
     dy = pa[:, None, 1] - pb[None, :, 1]
@@ -49,20 +51,35 @@ def mahalanobis_cost(pa: np.ndarray, Ca: np.ndarray, pb: np.ndarray, Cb: np.ndar
     return d2, np.log(det)
 
 
+def gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, *, gate_chi2: float, gate_m: float = np.inf):
+    """Costs d^2 + log det S (N, M) and the gate (N, M) of pa (N, 2), Ca (N, 2, 2), cls_a (N,) against
+    pb (M, 2), Cb (M, 2, 2), cls_b (M,): admissible = d^2 <= gate_chi2, |p_a - p_b| <= gate_m and
+    equal classes (compiled: `fusion_kernel.gated_costs`, the same arithmetic as `mahalanobis_cost`)."""
+    pa, pb = _rows2(pa), _rows2(pb)
+    cost = np.empty((pa.shape[0], pb.shape[0]))
+    admissible = np.empty(cost.shape, bool)
+    _kernel.gated_costs(pa, _rows22(Ca), _classes(cls_a), pb, _rows22(Cb), _classes(cls_b), float(gate_chi2),
+                        float(gate_m), cost, admissible)
+    return cost, admissible
+
+
+def _hungarian(cost: np.ndarray, admissible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-cost assignment rows (K,), cols (K,) int64 of cost (N, M) with the inadmissible
+    entries priced out (_BIG); the caller keeps only its admissible pairs."""
+    rows, cols = linear_sum_assignment(np.where(admissible, cost, _BIG))
+    return rows.astype(np.int64, copy=False), cols.astype(np.int64, copy=False)
+
+
 def gated_assignment(cost: np.ndarray, admissible: np.ndarray) -> Assignment:
     """Minimum-cost one-to-one assignment using only admissible entries of `cost (N, M)`."""
     n, m = cost.shape
     if n == 0 or m == 0:
-        return Assignment(np.zeros((0, 2), int), np.arange(n), np.arange(m))
-    c = np.where(admissible, cost, _BIG)
-    rows, cols = linear_sum_assignment(c)
-    ok = admissible[rows, cols]
-    pairs = np.stack([rows[ok], cols[ok]], axis=1).astype(int)
-    free_r = np.ones(n, bool)
-    free_r[pairs[:, 0]] = False
-    free_c = np.ones(m, bool)
-    free_c[pairs[:, 1]] = False
-    return Assignment(pairs, np.flatnonzero(free_r), np.flatnonzero(free_c))
+        return Assignment(np.zeros((0, 2), np.int64), np.arange(n), np.arange(m))
+    rows, cols = _hungarian(cost, admissible)
+    pairs = np.empty((rows.shape[0], 2), np.int64)
+    free_r, free_c = np.empty(n, bool), np.empty(m, bool)
+    k = _kernel.split_assignment(rows, cols, np.ascontiguousarray(admissible, bool), pairs, free_r, free_c)
+    return Assignment(pairs[:k], np.flatnonzero(free_r), np.flatnonzero(free_c))
 
 
 def associate(
@@ -77,13 +94,94 @@ def associate(
     gate_m: float = np.inf,
 ) -> Assignment:
     """Gated Hungarian assignment of set a (N) to set b (M) by position and class."""
-    pa, pb = np.asarray(pa, float).reshape(-1, 2), np.asarray(pb, float).reshape(-1, 2)
-    if pa.shape[0] == 0 or pb.shape[0] == 0:
-        return Assignment(np.zeros((0, 2), int), np.arange(pa.shape[0]), np.arange(pb.shape[0]))
-    d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
-    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])  # (N, M)
-    admissible = (d2 <= gate_chi2) & (dist <= gate_m) & (np.asarray(cls_a)[:, None] == np.asarray(cls_b)[None, :])
-    return gated_assignment(d2 + logdet, admissible)
+    cost, admissible = gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, gate_chi2=gate_chi2, gate_m=gate_m)
+    return gated_assignment(cost, admissible)
+
+
+@dataclass(frozen=True)
+class Clusters:
+    """Detections grouped into objects: cid (n,) the cluster of each detection row, and per cluster
+    (N,) its information-weighted estimate position (N, 2), cov (N, 2, 2) and its class cls (N,)."""
+
+    cid: np.ndarray
+    position: np.ndarray
+    cov: np.ndarray
+    cls: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.cls.shape[0])
+
+
+def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *, gate_chi2: float,
+                 gate_m: float) -> Clusters:
+    """Group the detections of several nodes that are the same object (see `cluster_across_nodes`).
+
+    pos (n, 2), cov (n, 2, 2), cls (n,): every node's detections as rows, node k's are the rows
+    offs[k]..offs[k+1]-1 (offs (K + 1,)). Node by node: Hungarian assignment of its detections to
+    the clusters so far (`fusion_kernel.gated_costs`, as in `associate`), then
+    (`fusion_kernel.merge_node`) the matched detections join their cluster, the others open new
+    clusters in row order, and every cluster's information form and estimate is updated:
+
+        Lambda = sum_i C_i^-1,  eta = sum_i C_i^-1 p_i,  C = Lambda^-1,  p = C eta.
+    """
+    pos, cov, cls = _rows2(pos), _rows22(cov), _classes(cls)
+    gate_chi2, gate_m = float(gate_chi2), float(gate_m)
+    n = pos.shape[0]
+    info, infop = np.empty((n, 2, 2)), np.empty((n, 2))
+    _kernel.information(cov, pos, info, infop)
+    c_info, c_infop = np.zeros((n, 2, 2)), np.zeros((n, 2))
+    c_cls = np.zeros(n, np.int64)
+    c_pos, c_cov = np.zeros((n, 2)), np.zeros((n, 2, 2))
+    cid = np.full(n, -1, np.int64)
+    nc = 0
+    for k in range(len(offs) - 1):
+        a, b = int(offs[k]), int(offs[k + 1])
+        if a == b:
+            continue
+        cost, adm = np.empty((nc, b - a)), np.empty((nc, b - a), bool)
+        if nc:
+            _kernel.gated_costs(c_pos[:nc], c_cov[:nc], c_cls[:nc], pos[a:b], cov[a:b], cls[a:b], gate_chi2, gate_m,
+                                cost, adm)
+            rows, cols = _hungarian(cost, adm)
+        else:
+            rows = cols = _NO_INDEX
+        nc = _kernel.merge_node(rows, cols, adm, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov, cid, nc)
+    return Clusters(cid, c_pos[:nc], c_cov[:nc], c_cls[:nc])
+
+
+def cluster_rows_reference(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *,
+                           gate_chi2: float, gate_m: float) -> Clusters:
+    """`cluster_rows` in numpy (the reference of the compiled path, for tests): the costs from
+    `mahalanobis_cost`, the information form by `inv2`, array operations instead of the kernels."""
+    pos, cov, cls = np.asarray(pos, float), np.asarray(cov, float), np.asarray(cls)
+    n = pos.shape[0]
+    info = inv2(cov)
+    infop = np.einsum("nij,nj->ni", info, pos)
+    c_info, c_infop, c_cls = np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0, cls.dtype)
+    c_pos, c_cov = np.zeros((0, 2)), np.zeros((0, 2, 2))
+    cid = np.full(n, -1, np.int64)
+    for k in range(len(offs) - 1):
+        a, b = int(offs[k]), int(offs[k + 1])
+        if a == b:
+            continue
+        new = np.arange(b - a)
+        if c_cls.size:
+            d2, logdet = mahalanobis_cost(c_pos, c_cov, pos[a:b], cov[a:b])
+            dx = c_pos[:, None, :] - pos[None, a:b, :]
+            adm = (d2 <= gate_chi2) & (np.hypot(dx[..., 0], dx[..., 1]) <= gate_m) & (c_cls[:, None] == cls[None, a:b])
+            asg = gated_assignment(d2 + logdet, adm)
+            r, j, new = asg.pairs[:, 0], asg.pairs[:, 1], asg.unmatched_cols
+            cid[a + j] = r
+            c_info[r] += info[a + j]
+            c_infop[r] += infop[a + j]
+        cid[a + new] = c_cls.size + np.arange(new.size)
+        c_info = np.concatenate([c_info, info[a + new]])
+        c_infop = np.concatenate([c_infop, infop[a + new]])
+        c_cls = np.concatenate([c_cls, cls[a + new]])
+        c_cov = inv2(c_info)
+        c_pos = np.einsum("nij,nj->ni", c_cov, c_infop)
+    return Clusters(cid, c_pos, c_cov, c_cls)
 
 
 def cluster_across_nodes(
@@ -102,52 +200,46 @@ def cluster_across_nodes(
     cameras). Nodes are merged one at a time: Hungarian assignment of the
     node's detections to the clusters so far, the cluster represented by the
     information-weighted mean of its members, C = (sum C_i^-1)^-1,
-    p = C sum C_i^-1 p_i.
+    p = C sum C_i^-1 p_i (`cluster_rows`).
     """
-    clusters: list[list[tuple[int, int]]] = []
-    total = sum(int(np.shape(p)[0]) for p in positions)
-    # information form of every cluster (rows 0..nc-1 in use): sum C_i^-1 (., 2, 2), sum C_i^-1 p_i (., 2)
-    c_info = np.zeros((total, 2, 2))
-    c_infop = np.zeros((total, 2))
-    c_cls = np.zeros(total, np.int64)
-    nc = 0
-    c_pos = c_cov = None
-    for k, (p, C, cl) in enumerate(zip(positions, covs, classes)):
-        p = np.asarray(p, float).reshape(-1, 2)
-        C = np.asarray(C, float).reshape(-1, 2, 2)
-        cl = np.asarray(cl).reshape(-1)
-        if p.shape[0] == 0:
-            continue
-        info = inv2(C)  # (N_k, 2, 2)
-        infop = _matvec2(info, p)  # C^-1 p (N_k, 2)
-        if nc:
-            a = associate(c_pos, c_cov, c_cls[:nc], p, C, cl, gate_chi2=gate_chi2, gate_m=gate_m)
-            r, j, new = a.pairs[:, 0], a.pairs[:, 1], a.unmatched_cols
-            for rr, jj in zip(r.tolist(), j.tolist()):
-                clusters[rr].append((k, jj))
-            # a cluster gets at most one detection per node: the rows r are distinct
-            c_info[r] += info[j]
-            c_infop[r] += infop[j]
-        else:
-            new = np.arange(p.shape[0])
-        clusters.extend([(k, jj)] for jj in new.tolist())
-        m = new.size
-        c_info[nc:nc + m] = info[new]
-        c_infop[nc:nc + m] = infop[new]
-        c_cls[nc:nc + m] = cl[new]
-        nc += m
-        # cluster estimate: C = (sum C_i^-1)^-1, p = C sum C_i^-1 p_i
-        c_cov = inv2(c_info[:nc])
-        c_pos = _matvec2(c_cov, c_infop[:nc])
+    sizes = [int(np.shape(p)[0]) for p in positions]
+    if not sum(sizes):
+        return []
+    offs = np.concatenate([[0], np.cumsum(sizes)])
+    cl = cluster_rows(
+        np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in positions]),
+        np.concatenate([np.asarray(C, float).reshape(-1, 2, 2) for C in covs]),
+        np.concatenate([np.asarray(c).reshape(-1) for c in classes]),
+        offs, gate_chi2=gate_chi2, gate_m=gate_m,
+    )
+    clusters: list[list[tuple[int, int]]] = [[] for _ in range(cl.n)]
+    node = np.repeat(np.arange(len(sizes)), sizes)
+    for n, (c, k) in enumerate(zip(cl.cid.tolist(), node.tolist())):
+        clusters[c].append((k, n - int(offs[k])))
     return clusters
 
 
-def _matvec2(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """M x for 2x2 matrices M (N, 2, 2) and vectors x (N, 2) -> (N, 2)."""
-    out = np.empty_like(x)
-    out[:, 0] = M[:, 0, 0] * x[:, 0] + M[:, 0, 1] * x[:, 1]
-    out[:, 1] = M[:, 1, 0] * x[:, 0] + M[:, 1, 1] * x[:, 1]
-    return out
+_NO_INDEX = np.zeros(0, np.int64)
+
+
+def _writeable(a: np.ndarray) -> np.ndarray:
+    """a, or a copy of it if it is read-only (the kernels' signatures take writeable arrays)."""
+    return a if a.flags.writeable else a.copy()
+
+
+def _rows2(x) -> np.ndarray:
+    """x as a C-contiguous writeable float (N, 2) array."""
+    return _writeable(np.ascontiguousarray(x, float).reshape(-1, 2))
+
+
+def _rows22(x) -> np.ndarray:
+    """x as a C-contiguous writeable float (N, 2, 2) array."""
+    return _writeable(np.ascontiguousarray(x, float).reshape(-1, 2, 2))
+
+
+def _classes(c) -> np.ndarray:
+    """Class labels (N,) as a C-contiguous writeable int64 array."""
+    return _writeable(np.ascontiguousarray(c, np.int64).reshape(-1))
 
 
 def inv2(C: np.ndarray) -> np.ndarray:

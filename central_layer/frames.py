@@ -10,6 +10,7 @@ estimation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -132,9 +133,10 @@ class NodeFrame:
         )
 
 
-@dataclass(frozen=True)
-class Member:
-    """One node's detection that went into a fused detection (for clock estimation)."""
+class Member(NamedTuple):
+    """One node's detection that went into a fused detection (for clock estimation).
+    A named tuple: a fused instant creates one per node detection, at a fraction of a
+    frozen dataclass's construction cost."""
 
     node_id: str
     stamp: float  # corrected capture time (CL clock, s)

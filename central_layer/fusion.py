@@ -1,7 +1,7 @@
 """Cross-node fusion of one instant's node frames into tracker measurements.
 
 Detections of the same object by several nodes (clustered by
-`association.cluster_across_nodes`) are fused:
+`association.cluster_rows`) are fused:
 
 - people seen by several nodes: the multi-view MLE of the paper's eq. 7 over
   *every* view's raw per-joint Gaussians (all cameras of all nodes) plus the
@@ -17,18 +17,23 @@ Detections of the same object by several nodes (clustered by
   nodes' planar estimates, C = (sum C_k^-1)^-1, p = C sum C_k^-1 p_k, and the
   precision-weighted circular mean of the yaws.
 
-All clusters are fused at once: each detection is a row with its cluster index,
-the per-cluster sums are one (clusters x detections) one-hot product.
+All clusters are fused at once: each detection is a row with its cluster index;
+the clustering leaves each cluster's information sums (its planar estimate), and
+the per-cluster sums of yaws and scores are one pass over the rows, both in the
+compiled kernels of `fusion_kernel` (a 4-node instant is a few hundred 2x2
+operations: numpy would spend its time in call overhead).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 from typing import Callable
 
 import numpy as np
 
-from central_layer.association import cluster_across_nodes, inv2
+from central_layer import fusion_kernel as _kernel
+from central_layer.association import cluster_rows
 from central_layer.ekf import wrap_angle
 from central_layer.frames import PERSON, ROBOT, Detections, Member, NodeFrame
 from schemas.skeleton import L_HIP, NUM_JOINTS as J, R_HIP
@@ -70,7 +75,8 @@ class FusionParams:
 
 
 def _floor_cov(C: np.ndarray, sigma: float) -> np.ndarray:
-    """Symmetrise and add sigma^2 I: a noise floor (m^2) that keeps covariances positive definite."""
+    """Symmetrise and add sigma^2 I: a noise floor (m^2) that keeps covariances positive definite
+    (numpy reference of `fusion_kernel.detection_rows`, which `fuse_frames` uses)."""
     C = 0.5 * (C + np.swapaxes(C, -1, -2))
     return C + (sigma**2) * np.eye(C.shape[-1])
 
@@ -139,91 +145,67 @@ def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
 @dataclass(frozen=True)
 class MultiviewResult:
     """Fused skeletons of Q people: joints (Q, 17, 3), valid (Q, 17), ok (Q,) converged,
-    position (Q, 2) hip midpoint, position_cov (Q, 2, 2), yaw (Q,), yaw_var (Q,)."""
+    position (Q, 2) hip midpoint, yaw (Q,), yaw_var (Q,)."""
 
     joints: np.ndarray
     valid: np.ndarray
     ok: np.ndarray
     position: np.ndarray
-    position_cov: np.ndarray
     yaw: np.ndarray
     yaw_var: np.ndarray
 
 
 def multiview_refine(
     frames: list[NodeFrame],
-    persons: list[list[tuple[int, int]]],
+    q_of: np.ndarray,
+    n_fused: int,
+    joints: np.ndarray,
+    stature: np.ndarray,
     params: FusionParams,
     solver: Callable | None = None,
 ) -> MultiviewResult:
-    """Multi-view MLE (eq. 7) of Q persons seen by several nodes.
+    """Multi-view MLE (eq. 7) of Q = n_fused persons seen by several nodes.
 
-    persons: per fused person the (frame index, person index) members. All
-    their views enter the solver as they are, and so do all their LiDAR
-    constraint sets (`lidar_person`: the solver sums every set's quadratic form
-    per joint, the exact merge of `combine_gaussians` without forming it). The
-    start is the members' refined skeletons averaged joint by joint (a warm
-    start next to the optimum), the bone lengths come from the members' mean
-    stature. Position = hip midpoint with its covariance from the solver's
-    Laplace covariance, yaw and its variance from the torso (`torso_yaw`), as
-    on the edge node. Gathered frame by frame (one pass per node, not per member).
+    The frames' persons in frame order are the rows p of q_of (P,) (their fused person, -1: not
+    fused), joints (P, 17, 3) (their refined skeletons) and stature (P,). All views of the fused
+    persons enter the solver as they are, and so do all their LiDAR constraint sets
+    (`lidar_person`: the solver sums every set's quadratic form per joint, the exact merge of
+    `combine_gaussians` without forming it). The start is the members' refined skeletons
+    averaged joint by joint (a warm start next to the optimum), the bone lengths come from the
+    members' mean stature (`fusion_kernel.member_means`). Position = hip midpoint, yaw and its
+    variance from the torso and the solver's Laplace covariance (`torso_yaw`), as on the edge
+    node. Every frame's views (and LiDAR sets) are gathered at once, not person by person.
     """
-    Q = len(persons)
+    Q = int(n_fused)
     solver = solver or _edge_solver()
-    # member table: frame mk[n], person mi[n] of that frame, fused person mq[n]
-    mk = np.array([k for mem in persons for k, _ in mem], np.int64)
-    mi = np.array([i for mem in persons for _, i in mem], np.int64)
-    mq = np.repeat(np.arange(Q), [len(mem) for mem in persons])
-    vm, vc, vv, vp = [], [], [], []
-    lm, lc, lv, lp = [], [], [], []
-    jsum = np.zeros((Q, J, 3))
-    cnt = np.zeros(Q)
-    st_sum = np.zeros(Q)
-    for k in np.unique(mk):
-        f = frames[k]
-        sel = mk == k
-        fi, fq = mi[sel], mq[sel]
-        q_of = np.full(f.n_persons, -1, np.int64)  # fused person of each of the frame's persons
-        q_of[fi] = fq
-        vq = q_of[f.view_person]
-        keep = vq >= 0
-        if keep.all():  # every view of the frame is used (the common case): no copies
-            vm.append(f.view_mean)
-            vc.append(f.view_cov)
-            vv.append(f.view_valid)
-            vp.append(vq)
-        else:
-            vm.append(f.view_mean[keep])
-            vc.append(f.view_cov[keep])
-            vv.append(f.view_valid[keep])
-            vp.append(vq[keep])
-        if params.use_lidar and f.lidar_valid is not None:
-            has = f.lidar_valid[fi].any(axis=1)
-            lm.append(f.lidar_mean[fi[has]])
-            lc.append(f.lidar_cov[fi[has]])
-            lv.append(f.lidar_valid[fi[has]])
-            lp.append(fq[has])
-        # start = mean of the members' skeletons, stature = mean of theirs (a person is once per frame)
-        jsum[fq] += f.joints[fi]
-        cnt[fq] += 1.0
-        st_sum[fq] += f.stature[fi]
-    init = jsum / np.maximum(cnt, 1.0)[:, None, None]
-    stature = st_sum / np.maximum(cnt, 1.0)
+    offp = list(accumulate((f.n_persons for f in frames), initial=0))  # first person row of each frame
+    # views: person row of each view -> its fused person; the views of unfused persons are left out
+    vq = q_of[np.concatenate([f.view_person + offp[k] for k, f in enumerate(frames)])]
+    vm, vc, vv = (np.concatenate([getattr(f, name) for f in frames]) for name in ("view_mean", "view_cov", "view_valid"))
+    keep = vq >= 0
+    if not keep.all():
+        vm, vc, vv, vq = vm[keep], vc[keep], vv[keep], vq[keep]
+    # LiDAR constraint sets of the fused persons that have any
+    l_args, lidar = (None, None, None), {}
+    lf = [k for k, f in enumerate(frames) if f.lidar_valid is not None and f.lidar_valid.any()] if params.use_lidar else []
+    if lf:
+        lq = np.concatenate([q_of[offp[k]:offp[k + 1]] for k in lf])
+        lv = np.concatenate([frames[k].lidar_valid for k in lf])
+        has = (lq >= 0) & lv.any(axis=1)
+        if has.any():
+            lm = np.concatenate([frames[k].lidar_mean for k in lf])[has]
+            lc = np.concatenate([frames[k].lidar_cov for k in lf])[has]
+            l_args, lidar = (lm, lc, lv[has]), dict(lidar_person=lq[has])
+    init, mean_stature = np.empty((Q, J, 3)), np.empty(Q)
+    _kernel.member_means(q_of, joints, stature, init, mean_stature)
     lengths_of, sigma_of = _edge_bones()
-    bone_lengths = lengths_of(stature)
+    bone_lengths = lengths_of(mean_stature)
     bone_sigma = sigma_of(bone_lengths, params.bone_sigma_frac, params.bone_sigma_min_m)
-    n_l = sum(a.shape[0] for a in lp)
-    lidar = {}
-    if n_l:
-        lidar = dict(lidar_person=np.concatenate(lp))
-        l_args = (np.concatenate(lm), np.concatenate(lc), np.concatenate(lv))
-    else:
-        l_args = (None, None, None)
     res = solver(
-        np.concatenate(vm),
-        np.concatenate(vc),
-        np.concatenate(vv),
-        np.concatenate(vp),
+        vm,
+        vc,
+        vv,
+        vq,
         Q,
         *l_args,
         bone_lengths,
@@ -246,20 +228,21 @@ def multiview_refine(
         joints = np.where(finite[:, None, None], joints, 0.0)
         if cov is not None:
             cov = np.where(finite[:, None, None], cov, np.eye(3 * J))
-    # position = hip midpoint:  p = (x_L + x_R) / 2,  C = (C_LL + C_RR + C_LR + C_RL) / 4
+    # position = hip midpoint:  p = (x_L + x_R) / 2
     position = 0.5 * (joints[:, L_HIP, :2] + joints[:, R_HIP, :2])
-    if cov is not None:
-        C = cov.reshape(Q, J, 3, J, 3)
-        pc = 0.25 * (
-            C[:, L_HIP, :2, L_HIP, :2] + C[:, R_HIP, :2, R_HIP, :2] + C[:, L_HIP, :2, R_HIP, :2] + C[:, R_HIP, :2, L_HIP, :2]
-        )
-        pc = 0.5 * (pc + np.swapaxes(pc, -1, -2))
-    else:
-        pc = None
     yaw, yaw_var = _edge_yaw()(joints, np.ones_like(valid), cov)
-    if pc is None:
-        pc = np.zeros((Q, 2, 2))
-    return MultiviewResult(joints, valid, ok, position, pc, np.asarray(yaw, float), np.asarray(yaw_var, float))
+    return MultiviewResult(joints, valid, ok, position, np.asarray(yaw, float), np.asarray(yaw_var, float))
+
+
+def _person_stack(frames: list[NodeFrame]):
+    """The frames' persons in frame order: joints (P, 17, 3), joints_valid (P, 17), stature (P,)
+    (zeros / False for a frame that sent no skeletons)."""
+
+    def cat(name, shape, dtype):
+        return np.concatenate([np.asarray(getattr(f, name), dtype) if getattr(f, name) is not None
+                               else np.zeros((f.n_persons,) + shape, dtype) for f in frames])
+
+    return cat("joints", (J, 3), float), cat("joints_valid", (J,), bool), cat("stature", (), float)
 
 
 def fuse_frames(
@@ -272,67 +255,53 @@ def fuse_frames(
 
     frames: one per node; stamps: their corrected capture times (CL clock, s).
     The result's stamp is the mean of `stamps`.
+
+    Every detection of every frame is a row n (frame by frame: its persons, then its robots);
+    `cluster_rows` gives each row its cluster and each cluster its information-weighted planar
+    estimate, `fusion_kernel.cluster_sums` the per-cluster yaw sums, best score and size.
     """
-    t = float(np.mean(stamps)) if stamps else 0.0
-    pos_l, cov_l, cls_l, yaw_l, yv_l, sc_l, kind = [], [], [], [], [], [], []
-    floor = params.pos_sigma_floor_m
-    for f in frames:
-        P = f.n_persons
-        R = int(f.robot_pose.shape[0])
-        p = np.concatenate([f.pose[:, :2], f.robot_pose[:, :2]]).reshape(-1, 2)
-        C = np.concatenate([f.pose_cov[:, :2, :2], f.robot_pose_cov[:, :2, :2]]).reshape(-1, 2, 2)
-        pos_l.append(p)
-        cov_l.append(_floor_cov(C, floor))
-        cls_l.append(np.concatenate([np.full(P, PERSON), np.full(R, ROBOT)]).astype(np.uint8))
-        yaw_l.append(np.concatenate([f.pose[:, 2], f.robot_pose[:, 2]]))
-        yv_l.append(np.concatenate([f.pose_cov[:, 2, 2], f.robot_pose_cov[:, 2, 2]]) + params.yaw_sigma_floor_rad**2)
-        sc_l.append(np.concatenate([f.score, np.ones(R)]))
-        kind.append(P)
-    clusters = cluster_across_nodes(pos_l, cov_l, cls_l, gate_chi2=params.gate_chi2, gate_m=params.gate_m)
-    N = len(clusters)
-    if N == 0:
+    t = float(np.add.reduce(np.asarray(stamps, float)) / len(stamps)) if len(stamps) else 0.0  # = np.mean
+    K = len(frames)
+    n_p = np.array([f.n_persons for f in frames], np.int64)
+    n_r = np.array([f.robot_pose.shape[0] for f in frames], np.int64)
+    n = int(n_p.sum() + n_r.sum())
+    if n == 0:
         return Detections(t, np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.ones(0), np.zeros(0, bool),
                           np.zeros(0, np.uint8), np.zeros(0), (), np.zeros((0, J, 3)), np.zeros((0, J), bool))
-
-    # multi-view MLE for people seen by several nodes that sent views
-    mv_idx = [
-        c
-        for c, cl in enumerate(clusters)
-        if len(cl) > 1
-        and cls_l[cl[0][0]][cl[0][1]] == PERSON
-        and all(frames[k].has_views for k, _ in cl)
-    ]
-    mv: MultiviewResult | None = None
-    mv_row: dict[int, int] = {}
-    if params.multiview and mv_idx:
-        mv = multiview_refine(frames, [clusters[c] for c in mv_idx], params, solver)
-        mv_row = {c: q for q, c in enumerate(mv_idx) if mv.ok[q]}
-
-    # every detection of every frame as one row n (frame order), cid[n] its cluster
-    pos, cov = np.concatenate(pos_l), np.concatenate(cov_l)
-    yaw, yvar, score = np.concatenate(yaw_l), np.concatenate(yv_l), np.concatenate(sc_l)
-    offs = np.cumsum([0] + [a.shape[0] for a in pos_l])
-    cid = np.empty(pos.shape[0], np.int64)
-    for c, cl in enumerate(clusters):
-        for k, i in cl:
-            cid[offs[k] + i] = c
-    onehot = np.zeros((N, pos.shape[0]))  # (N clusters, detections)
-    onehot[cid, np.arange(pos.shape[0])] = 1.0
+    offs, node_of, prow = np.empty(K + 1, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    person_row, has_views = np.empty(n, bool), np.empty(n, bool)
+    _kernel.frame_rows(n_p, n_r, np.array([f.has_views for f in frames], bool), offs, person_row, node_of, prow,
+                       has_views)
+    pose = np.concatenate([a for f in frames for a in (f.pose, f.robot_pose)], dtype=float)
+    pose_cov = np.concatenate([a for f in frames for a in (f.pose_cov, f.robot_pose_cov)], dtype=float)
+    pos, cov, yaw, yvar = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
+    _kernel.detection_rows(pose.reshape(n, 3), pose_cov.reshape(n, 3, 3), params.pos_sigma_floor_m**2,
+                           params.yaw_sigma_floor_rad**2, pos, cov, yaw, yvar)
+    cls = np.where(person_row, PERSON, ROBOT)
+    score = np.ones(n)
+    score[person_row] = np.concatenate([f.score for f in frames])
+    clusters = cluster_rows(pos, cov, cls, offs, gate_chi2=params.gate_chi2, gate_m=params.gate_m)
+    N, cid = clusters.n, clusters.cid
+    ws, wc, wsum, out_sc = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    count, first = np.empty(N, np.int64), np.empty(N, np.int64)
+    viewless = np.empty(N, np.int64)
+    _kernel.cluster_sums(yaw, yvar, score, cid, has_views, ws, wc, wsum, out_sc, count, first, viewless)
     # information-weighted planar fusion per cluster: C = (sum C_k^-1)^-1, p = C sum C_k^-1 p_k
-    info = inv2(cov)
-    out_C = inv2((onehot @ info.reshape(-1, 4)).reshape(N, 2, 2))
-    out_p = np.einsum("nij,nj->ni", out_C, onehot @ np.einsum("nij,nj->ni", info, pos))
-    # precision-weighted circular mean of the yaws: atan2(sum w sin, sum w cos), var = 1 / sum w
-    w = 1.0 / yvar
-    ws, wc, wsum = onehot @ (w * np.sin(yaw)), onehot @ (w * np.cos(yaw)), onehot @ w
-    out_sc = np.full(N, -np.inf)
-    np.maximum.at(out_sc, cid, score)
-    out_cls = np.concatenate(cls_l)[offs[[cl[0][0] for cl in clusters]] + [cl[0][1] for cl in clusters]]
+    out_p, out_C = clusters.position, clusters.cov
+    joints, joints_valid, stature = _person_stack(frames)
     out_j = np.zeros((N, J, 3))
     out_jv = np.zeros((N, J), bool)
-    if mv_row:
-        c_mv = np.fromiter(mv_row.keys(), np.int64, len(mv_row))
-        q_mv = np.fromiter(mv_row.values(), np.int64, len(mv_row))
+    # a cluster of one node's person: that node's skeleton
+    single = np.flatnonzero((count == 1) & person_row[first])
+    out_j[single], out_jv[single] = joints[prow[first[single]]], joints_valid[prow[first[single]]]
+    # multi-view MLE for people seen by several nodes that all sent views
+    mv_idx = np.flatnonzero((count > 1) & (clusters.cls == PERSON) & (viewless == 0))
+    if params.multiview and mv_idx.size:
+        q_of_cluster = np.full(N, -1, np.int64)
+        q_of_cluster[mv_idx] = np.arange(mv_idx.size)
+        mv = multiview_refine(frames, q_of_cluster[cid[person_row]], mv_idx.size, joints, stature, params, solver)
+        q_mv = np.flatnonzero(mv.ok)
+        c_mv = mv_idx[q_mv]
         # the multi-view MLE skeleton gives position and yaw; the planar information fusion
         # bounds the covariance from below (the solver's Laplace covariance ignores the nodes'
         # modelling errors)
@@ -347,15 +316,16 @@ def fuse_frames(
             wsum[c_mv] += wm
         else:  # the MLE yaw alone
             ws[c_mv], wc[c_mv], wsum[c_mv] = wm * np.sin(ym), wm * np.cos(ym), wm
+    # precision-weighted circular mean of the yaws: atan2(sum w sin, sum w cos), var = 1 / sum w
     out_yaw = np.asarray(wrap_angle(np.arctan2(ws, wc)), float)
     out_yv = 1.0 / wsum
-    members = []
-    for c, cl in enumerate(clusters):
-        if len(cl) == 1 and c not in mv_row:
-            k, i = cl[0]
-            if frames[k].joints is not None and i < kind[k]:
-                out_j[c], out_jv[c] = frames[k].joints[i], frames[k].joints_valid[i]
-        members.append(tuple(Member(frames[k].node_id, float(stamps[k]), pos_l[k][i], cov_l[k][i]) for k, i in cl))
     yaw_valid = np.isfinite(out_yv) & (out_yv <= params.yaw_sigma_max_rad**2)
     out_yv = np.where(np.isfinite(out_yv) & (out_yv > 0), out_yv, 1.0)
-    return Detections(t, out_p, out_C, out_yaw, out_yv, yaw_valid, out_cls, out_sc, tuple(members), out_j, out_jv)
+    # the node detections of each cluster, in row order
+    order = np.argsort(cid, kind="stable")
+    ids, st = [f.node_id for f in frames], [float(s) for s in stamps]
+    ms = [Member(ids[k], st[k], pos[r], cov[r]) for r, k in zip(order.tolist(), node_of[order].tolist())]
+    ends = np.cumsum(count).tolist()
+    members = tuple(tuple(ms[a:b]) for a, b in zip([0] + ends[:-1], ends))
+    out_cls = clusters.cls.astype(np.uint8)
+    return Detections(t, out_p, out_C, out_yaw, out_yv, yaw_valid, out_cls, out_sc, members, out_j, out_jv)

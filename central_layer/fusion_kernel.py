@@ -1,0 +1,256 @@
+"""Compiled (numba) kernels of cross-node association and planar fusion, on 2x2 blocks.
+
+The same mathematics as the numpy in `association.py` (`mahalanobis_cost`, `inv2`, the
+information-form cluster update of `cluster_rows_reference`) and `fusion.py` (`_floor_cov`,
+the per-cluster sums of `fuse_frames`), operation for operation. Arrays (float64 unless
+said, C-contiguous); n detections (rows), N clusters:
+
+    pos (n, 2), cov (n, 2, 2)      planar position estimates and their covariances
+    info (n, 2, 2), infop (n, 2)   their information form C^-1, C^-1 p
+    cid (n,) int64                 cluster of each row
+    c_info (., 2, 2), c_infop (., 2), c_cls (.,) int64, c_pos (., 2), c_cov (., 2, 2)
+                                   per cluster: sum C^-1, sum C^-1 p, class, and the estimate
+
+Numba, not numpy: a 4-node x 10-person instant is a few hundred 2x2 operations, but the
+numpy form needs ~100 array calls at ~2-5 us of call overhead each; compiled code does all
+of it in a few microseconds. The kernels are compiled eagerly with explicit signatures and
+cached on disk (`cache=True`), so importing this module is the warm-up (a process pays
+compilation once per installation, then a cache load).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_F8_1 = "float64[::1]"
+_F8_2 = "float64[:, ::1]"
+_F8_3 = "float64[:, :, ::1]"
+_I8_1 = "int64[::1]"
+_I8_2 = "int64[:, ::1]"
+_B_1 = "boolean[::1]"
+_B_2 = "boolean[:, ::1]"
+
+DET_FLOOR = 1e-18  # floor of det S in the Mahalanobis cost (a degenerate S would divide by 0)
+
+
+@njit(f"void({_F8_2}, {_F8_3}, {_I8_1}, {_F8_2}, {_F8_3}, {_I8_1}, float64, float64, {_F8_2}, {_B_2})",
+      cache=True)
+def gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, gate_chi2, gate_m, cost, admissible):  # pragma: no cover - compiled
+    """Negative log-likelihood costs and the gate of every pair (`association.mahalanobis_cost`).
+
+    pa (N, 2), Ca (N, 2, 2), cls_a (N,), pb (M, 2), Cb (M, 2, 2), cls_b (M,) -> cost (N, M),
+    admissible (N, M). Per pair, S = Ca + Cb = [[a, b], [c, d]], det = max(a d - b c, 1e-18)
+    (NaN -> 1e-18), delta = pa - pb = (dx, dy):
+
+        d^2 = (d dx^2 - (b + c) dx dy + a dy^2) / det,   cost = d^2 + log det,
+        admissible = d^2 <= gate_chi2  and  |delta| <= gate_m  and  cls_a == cls_b.
+    """
+    for i in range(pa.shape[0]):
+        for j in range(pb.shape[0]):
+            a = Ca[i, 0, 0] + Cb[j, 0, 0]
+            b = Ca[i, 0, 1] + Cb[j, 0, 1]
+            c = Ca[i, 1, 0] + Cb[j, 1, 0]
+            d = Ca[i, 1, 1] + Cb[j, 1, 1]
+            det = a * d - b * c
+            if not det > DET_FLOOR:
+                det = DET_FLOOR
+            dx = pa[i, 0] - pb[j, 0]
+            dy = pa[i, 1] - pb[j, 1]
+            d2 = (d * dx * dx - (b + c) * dx * dy + a * dy * dy) / det
+            cost[i, j] = d2 + math.log(det)
+            admissible[i, j] = d2 <= gate_chi2 and math.hypot(dx, dy) <= gate_m and cls_a[i] == cls_b[j]
+
+
+@njit(cache=True)
+def _inv2(C, out):  # pragma: no cover - compiled
+    """out (2, 2) = C^-1 = [[d, -b], [-c, a]] / (a d - b c) for C (2, 2) = [[a, b], [c, d]]."""
+    a, b, c, d = C[0, 0], C[0, 1], C[1, 0], C[1, 1]
+    det = a * d - b * c
+    out[0, 0] = d / det
+    out[0, 1] = -b / det
+    out[1, 0] = -c / det
+    out[1, 1] = a / det
+
+
+@njit(cache=True)
+def _matvec2(M, x, out):  # pragma: no cover - compiled
+    """out (2,) = M x for M (2, 2), x (2,)."""
+    out[0] = M[0, 0] * x[0] + M[0, 1] * x[1]
+    out[1] = M[1, 0] * x[0] + M[1, 1] * x[1]
+
+
+@njit(f"void({_F8_2}, {_F8_3}, float64, float64, {_F8_2}, {_F8_3}, {_F8_1}, {_F8_1})", cache=True)
+def detection_rows(pose, pose_cov, floor_var, yaw_floor_var, pos, cov, yaw, yaw_var):  # pragma: no cover - compiled
+    """The tracker-measurement rows of node detections (`fusion.fuse_frames`).
+
+    pose (n, 3) [x, y, yaw], pose_cov (n, 3, 3) -> pos (n, 2), cov (n, 2, 2), yaw (n,), yaw_var (n,):
+
+        C = (C_xy + C_xy^T) / 2 + floor_var I  (`fusion._floor_cov`),  yaw_var = C_yaw + yaw_floor_var.
+    """
+    for n in range(pose.shape[0]):
+        pos[n, 0] = pose[n, 0]
+        pos[n, 1] = pose[n, 1]
+        yaw[n] = pose[n, 2]
+        yaw_var[n] = pose_cov[n, 2, 2] + yaw_floor_var
+        for i in range(2):
+            for j in range(2):
+                cov[n, i, j] = 0.5 * (pose_cov[n, i, j] + pose_cov[n, j, i])
+        cov[n, 0, 0] += floor_var
+        cov[n, 1, 1] += floor_var
+
+
+@njit(f"void({_F8_3}, {_F8_2}, {_F8_3}, {_F8_2})", cache=True)
+def information(cov, pos, info, infop):  # pragma: no cover - compiled
+    """info (n, 2, 2) = C^-1 and infop (n, 2) = C^-1 p of cov (n, 2, 2), pos (n, 2)."""
+    for n in range(pos.shape[0]):
+        _inv2(cov[n], info[n])
+        _matvec2(info[n], pos[n], infop[n])
+
+
+@njit(f"int64({_I8_1}, {_I8_1}, {_B_2}, {_I8_2}, {_B_1}, {_B_1})", cache=True)
+def split_assignment(rows, cols, admissible, pairs, free_r, free_c):  # pragma: no cover - compiled
+    """Keep the admissible pairs of a full assignment rows (K,), cols (K,) on admissible (N, M):
+    pairs[:k] (., 2) the kept (row, col) in the given order, free_r (N,) and free_c (M,) True where
+    unmatched; returns k."""
+    free_r[:] = True
+    free_c[:] = True
+    k = 0
+    for t in range(rows.shape[0]):
+        r, c = rows[t], cols[t]
+        if admissible[r, c]:
+            pairs[k, 0] = r
+            pairs[k, 1] = c
+            free_r[r] = False
+            free_c[c] = False
+            k += 1
+    return k
+
+
+@njit(f"int64({_I8_1}, {_I8_1}, {_B_2}, int64, {_F8_3}, {_F8_2}, {_I8_1}, {_F8_3}, {_F8_2}, {_I8_1}, "
+      f"{_F8_2}, {_F8_3}, {_I8_1}, int64)", cache=True)
+def merge_node(rows, cols, admissible, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov, cid,
+               nc):  # pragma: no cover - compiled
+    """Merge one node's m detections (rows a..a+m-1, m = admissible.shape[1]) into the nc clusters
+    so far; returns the new nc.
+
+    rows (K,), cols (K,): the Hungarian assignment of clusters to the detections on the gate
+    admissible (nc, m); its admissible pairs are the matches (`split_assignment`), a match adds
+    the detection's information to its cluster (a cluster gets at most one detection per node),
+    the unmatched detections open clusters nc, nc + 1, ... in row order; cid[a + j] is set for
+    every detection. Then every cluster's estimate
+
+        C = (sum_i C_i^-1)^-1,   p = C sum_i C_i^-1 p_i.
+    """
+    m = admissible.shape[1]
+    pairs = np.empty((rows.shape[0], 2), np.int64)
+    free_r = np.empty(admissible.shape[0], np.bool_)
+    free_c = np.empty(m, np.bool_)
+    k = split_assignment(rows, cols, admissible, pairs, free_r, free_c)
+    for t in range(k):
+        r, n = pairs[t, 0], a + pairs[t, 1]
+        cid[n] = r
+        for i in range(2):
+            c_infop[r, i] += infop[n, i]
+            for j in range(2):
+                c_info[r, i, j] += info[n, i, j]
+    for j in range(m):
+        if not free_c[j]:
+            continue
+        n = a + j
+        cid[n] = nc
+        c_cls[nc] = cls[n]
+        for i in range(2):
+            c_infop[nc, i] = infop[n, i]
+            for q in range(2):
+                c_info[nc, i, q] = info[n, i, q]
+        nc += 1
+    for r in range(nc):
+        _inv2(c_info[r], c_cov[r])
+        _matvec2(c_cov[r], c_infop[r], c_pos[r])
+    return nc
+
+
+@njit(f"void({_I8_1}, {_I8_1}, {_B_1}, {_I8_1}, {_B_1}, {_I8_1}, {_I8_1}, {_B_1})", cache=True)
+def frame_rows(n_persons, n_robots, has_views, offs, person_row, node, person, row_views):  # pragma: no cover - compiled
+    """The row layout of K frames' detections, frame by frame its persons then its robots.
+
+    n_persons (K,), n_robots (K,), has_views (K,) -> offs (K + 1,) first row of each frame,
+    and per row (n,): person_row, node (its frame), person (its index among all frames' persons
+    in frame order, -1 for robots), row_views (its frame sent views).
+    """
+    n, p = 0, 0
+    for k in range(n_persons.shape[0]):
+        offs[k] = n
+        for i in range(n_persons[k] + n_robots[k]):
+            is_p = i < n_persons[k]
+            person_row[n] = is_p
+            node[n] = k
+            person[n] = p if is_p else -1
+            row_views[n] = has_views[k]
+            p += 1 if is_p else 0
+            n += 1
+    offs[n_persons.shape[0]] = n
+
+
+@njit(f"void({_F8_1}, {_F8_1}, {_F8_1}, {_I8_1}, {_B_1}, {_F8_1}, {_F8_1}, {_F8_1}, {_F8_1}, {_I8_1}, "
+      f"{_I8_1}, {_I8_1})", cache=True)
+def cluster_sums(yaw, yaw_var, score, cid, has_views, ws, wc, wsum, best, count, first,
+                 viewless):  # pragma: no cover - compiled
+    """Per-cluster sums over the rows (n,) of cid (n,): for the precision-weighted circular mean of
+    the yaws, and the best score, the size, the first row and the number of rows without views
+    (has_views (n,) False) of each cluster (N,):
+
+        w = 1 / yaw_var,  ws = sum w sin(yaw),  wc = sum w cos(yaw),  wsum = sum w,
+        best = max score,  count = number of rows,  first = lowest row,  viewless = rows without views.
+    """
+    ws[:] = 0.0
+    wc[:] = 0.0
+    wsum[:] = 0.0
+    best[:] = -np.inf
+    count[:] = 0
+    viewless[:] = 0
+    for n in range(cid.shape[0] - 1, -1, -1):
+        c = cid[n]
+        first[c] = n
+    for n in range(cid.shape[0]):
+        c = cid[n]
+        w = 1.0 / yaw_var[n]
+        ws[c] += w * math.sin(yaw[n])
+        wc[c] += w * math.cos(yaw[n])
+        wsum[c] += w
+        best[c] = max(best[c], score[n])
+        count[c] += 1
+        if not has_views[n]:
+            viewless[c] += 1
+
+
+@njit(f"void({_I8_1}, {_F8_3}, {_F8_1}, {_F8_3}, {_F8_1})", cache=True)
+def member_means(q_of, joints, stature, init, mean_stature):  # pragma: no cover - compiled
+    """Mean skeleton and stature of the members of each fused person (`fusion.multiview_refine`).
+
+    q_of (P,) fused person of each node person (-1: none), joints (P, 17, 3), stature (P,) ->
+    init (Q, 17, 3) = sum joints / max(count, 1), mean_stature (Q,) = sum stature / max(count, 1),
+    summed in row order.
+    """
+    Q = init.shape[0]
+    cnt = np.zeros(Q)
+    init[:] = 0.0
+    mean_stature[:] = 0.0
+    for p in range(q_of.shape[0]):
+        q = q_of[p]
+        if q < 0:
+            continue
+        for j in range(joints.shape[1]):
+            for i in range(3):
+                init[q, j, i] += joints[p, j, i]
+        mean_stature[q] += stature[p]
+        cnt[q] += 1.0
+    for q in range(Q):
+        c = max(cnt[q], 1.0)
+        for j in range(init.shape[1]):
+            for i in range(3):
+                init[q, j, i] /= c
+        mean_stature[q] /= c
