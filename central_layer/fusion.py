@@ -113,9 +113,9 @@ def _edge_solver():
 
 
 def _edge_yaw():
-    from edge_node.pose.yaw import torso_yaw
+    from edge_node.pose.yaw import torso_yaw, yaw_map
 
-    return torso_yaw
+    return torso_yaw, yaw_map
 
 
 def _edge_bones():
@@ -174,7 +174,10 @@ def multiview_refine(
     averaged joint by joint (a warm start next to the optimum), the bone lengths come from the
     members' mean stature (`fusion_kernel.member_means`). Position = hip midpoint, yaw and its
     variance from the torso and the solver's Laplace covariance (`torso_yaw`), as on the edge
-    node. Every frame's views (and LiDAR sets) are gathered at once, not person by person.
+    node; of that covariance the yaw needs only Cov_F = L Cov L^T (Q, 2, 2) of its torso vector
+    F = L x (L = `yaw_map` (Q, 2, 51)), which the solver computes itself (`cov_map=L`: r = 2
+    solves instead of the 51 x 51 inverse). Every frame's views (and LiDAR sets) are gathered
+    at once, not person by person. solver: `refine_poses` or a callable with its signature.
     """
     Q = int(n_fused)
     solver = solver or _edge_solver()
@@ -201,6 +204,9 @@ def multiview_refine(
     lengths_of, sigma_of = _edge_bones()
     bone_lengths = lengths_of(mean_stature)
     bone_sigma = sigma_of(bone_lengths, params.bone_sigma_frac, params.bone_sigma_min_m)
+    yaw_of, yaw_map = _edge_yaw()
+    all_joints = np.ones((Q, J), bool)  # the yaw counts every joint of the fused skeleton
+    L = yaw_map(all_joints)
     res = solver(
         vm,
         vc,
@@ -214,23 +220,24 @@ def multiview_refine(
         max_iter=params.max_iter,
         tol=params.tol,
         unobserved_sigma=params.unobserved_sigma_m,
+        cov_map=L,
         **lidar,
     )
     joints = np.asarray(res.joints, float)
     valid = np.asarray(res.valid, bool)
-    cov = getattr(res, "covariance", None)
+    cov_f = getattr(res, "covariance", None)  # Cov_F (Q, 2, 2)
     finite = np.isfinite(joints.reshape(Q, -1)).all(axis=1)
-    if cov is not None:
-        cov = np.asarray(cov, float)
-        finite &= np.isfinite(cov.reshape(Q, -1)).all(axis=1)
+    if cov_f is not None:
+        cov_f = np.asarray(cov_f, float)
+        finite &= np.isfinite(cov_f.reshape(Q, -1)).all(axis=1)
     ok = np.asarray(res.converged, bool) & finite
-    if not finite.all():  # never pass NaN / inf on: zero joints, identity covariance
+    if not finite.all():  # never pass NaN / inf on: zero joints, identity covariance (Cov_F = L L^T)
         joints = np.where(finite[:, None, None], joints, 0.0)
-        if cov is not None:
-            cov = np.where(finite[:, None, None], cov, np.eye(3 * J))
+        if cov_f is not None:
+            cov_f = np.where(finite[:, None, None], cov_f, np.matmul(L, np.swapaxes(L, 1, 2)))
     # position = hip midpoint:  p = (x_L + x_R) / 2
     position = 0.5 * (joints[:, L_HIP, :2] + joints[:, R_HIP, :2])
-    yaw, yaw_var = _edge_yaw()(joints, np.ones_like(valid), cov)
+    yaw, yaw_var = yaw_of(joints, all_joints, torso_cov=cov_f)
     return MultiviewResult(joints, valid, ok, position, np.asarray(yaw, float), np.asarray(yaw_var, float))
 
 

@@ -12,7 +12,7 @@ from edge_node.pose.anthropometry import (
     joint_height_prior,
     stride_templates,
 )
-from edge_node.pose.yaw import torso_yaw
+from edge_node.pose.yaw import torso_yaw, yaw_map
 from schemas.config.sensors import CameraConfig
 
 
@@ -259,3 +259,83 @@ def test_compiled_person_centres_equal_the_numpy_reference():
     fast, ref = mle.person_centers(q), mle._person_centers_reference(q)
     np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
     assert np.all(np.isfinite(fast)) and np.array_equal(fast[3], [0.0, 0.0])
+
+
+def _projection_cases(rng):
+    """refine_poses arguments of 1-3 people, some stopped early from a compressed start (their exact
+    Hessian at the result is not positive definite: the covariance takes the guarded one)."""
+    cases = []
+    for k in range(10):
+        insts = [_instance(rng, n_views=1 + (k + i) % 2, drop=0.1 + 0.25 * ((k + i) % 3), lidar=(k + i) % 2 == 0)[1]
+                 for i in range(1 + k % 3)]
+        cat = {a: np.concatenate([s[a] for s in insts]) for a in ("view_mean", "view_cov", "view_valid",
+                                                                  "bone_lengths", "bone_sigma", "init")}
+        p = len(insts)
+        kw = dict(max_iter=50)
+        if k % 2:  # compressed start, one step
+            c = cat["init"].mean(axis=1, keepdims=True)
+            cat["init"] = c + 0.3 * (cat["init"] - c) + rng.normal(0, 0.05, cat["init"].shape)
+            kw = dict(max_iter=1)
+        vp = np.concatenate([np.full(s["view_mean"].shape[0], i) for i, s in enumerate(insts)])
+        args = dict(view_mean=cat["view_mean"], view_cov=cat["view_cov"], view_valid=cat["view_valid"],
+                    view_person=vp, n_persons=p, lidar_mean=None, lidar_cov=None, lidar_valid=None,
+                    bone_lengths=cat["bone_lengths"], bone_sigma=cat["bone_sigma"], init=cat["init"], **kw)
+        G = rng.normal(size=(p, 1 + k % 4, 51))
+        cases.append((args, G))
+    return cases
+
+
+def test_projected_covariance_equals_the_projection_of_the_full_one():
+    """refine_poses(cov_map=G) returns G Cov G^T (P, r, r) of the full Laplace covariance Cov, in the
+    compiled kernel (r block solves) and in the numpy reference (to rounding), guarded Hessians included."""
+    rng = np.random.default_rng(13)
+    guarded = 0
+    for args, G in _projection_cases(rng):
+        full = mle.refine_poses(**args)
+        proj = mle.refine_poses(**args, cov_map=G)
+        ref = mle.refine_poses(**args, cov_map=G, method="numpy")
+        want = G @ full.covariance @ np.swapaxes(G, 1, 2)
+        assert proj.covariance.shape == want.shape == ref.covariance.shape
+        np.testing.assert_array_equal(proj.joints, full.joints)
+        np.testing.assert_allclose(proj.covariance, want, rtol=0, atol=1e-10 * np.abs(want).max())
+        np.testing.assert_allclose(ref.covariance, want, rtol=0, atol=1e-9 * np.abs(want).max())
+        np.testing.assert_array_equal(proj.covariance, np.swapaxes(proj.covariance, 1, 2))
+        p = args["n_persons"]
+        q = mle.quadratic_data(args["view_mean"], args["view_cov"], args["view_valid"], args["view_person"], p,
+                               None, None, None)
+        H = mle._Problem(q, args["bone_lengths"], args["bone_sigma"], args["init"], 0.5).derivatives(
+            full.joints.reshape(p, -1), True)[2]
+        guarded += int((np.linalg.eigvalsh(H[:, :15, :15])[:, 0] <= 0).sum()
+                       + (np.linalg.eigvalsh(H[:, 15:, 15:])[:, 0] <= 0).sum())
+    assert guarded  # the guarded-Hessian fallback was exercised
+    # the yaw's map, as the central layer uses it
+    args, _ = _projection_cases(rng)[0]
+    L = yaw_map(np.ones((args["n_persons"], 17), bool))
+    full = mle.refine_poses(**args)
+    np.testing.assert_allclose(mle.refine_poses(**args, cov_map=L).covariance,
+                               mle.project_covariance(L, full.covariance), rtol=1e-10)
+    with pytest.raises(ValueError, match="cov_map"):
+        mle.refine_poses(**args, cov_map=np.zeros((args["n_persons"], 2, 50)))
+    with pytest.raises(ValueError, match="full covariance"):
+        mle.refine_poses(**args, cov_map=L).joint_cov()
+    none = dict(args, view_mean=args["view_mean"][:0], view_cov=args["view_cov"][:0], view_valid=args["view_valid"][:0],
+                view_person=args["view_person"][:0], n_persons=0, init=args["init"][:0])
+    assert mle.refine_poses(**none, cov_map=np.zeros((0, 2, 51))).covariance.shape == (0, 2, 2)
+
+
+def test_torso_yaw_from_a_projected_covariance_equals_the_full_one():
+    """torso_yaw(torso_cov=L Cov L^T) == torso_yaw(covariance=Cov), L = yaw_map(valid)."""
+    rng = np.random.default_rng(14)
+    args, _ = _projection_cases(rng)[2]
+    res = mle.refine_poses(**args)
+    p = args["n_persons"]
+    for valid in (np.ones((p, 17), bool), rng.random((p, 17)) < 0.7):
+        y, v = torso_yaw(res.joints, valid, res.covariance)
+        proj = mle.refine_poses(**args, cov_map=yaw_map(valid))
+        y2, v2 = torso_yaw(proj.joints, valid, torso_cov=proj.covariance)
+        np.testing.assert_array_equal(y2, y)
+        np.testing.assert_allclose(v2, v, rtol=1e-10)
+    with pytest.raises(ValueError, match="not both"):
+        torso_yaw(res.joints, valid, res.covariance, torso_cov=proj.covariance)
+    with pytest.raises(ValueError, match="torso_cov"):
+        torso_yaw(res.joints, valid, torso_cov=np.zeros((p, 3, 3)))

@@ -37,10 +37,13 @@ batched version: the Hessian written with one np.put of its non-zero blocks,
 one LAPACK dposv per person, people that stop leave the batch. Both stop a
 person before evaluating a step whose predicted gain is <= tol x cost. No bone
 joins the face (joints 0-4) to the body, so the Laplace covariance inverts a
-(15, 15) and a (36, 36) block (the kernel: from the same block factor). The data
-terms (`quadratic_data`) and the start's candidate search (`start_kernel`) are
-compiled too; the kernels load from numba's on-disk cache at import
-(`warmup()` also touches the lazily loaded ones).
+(15, 15) and a (36, 36) block (the kernel: from the same block factor; a caller
+that needs only the covariance G Cov G^T of r linear functions G (r, 51) of the
+joints, like the yaw's, passes `cov_map` and the kernel does r solves with the
+factor instead of inverting it). The data terms (`quadratic_data`) and the
+start's candidate search (`start_kernel`) are compiled too; the kernels load
+from numba's on-disk cache at import (`warmup()` also touches the lazily
+loaded ones).
 
 The back-projected Gaussians are ~30x longer along each ray than across, so
 the start matters: `initial_pose` slides every view's mean along its ray
@@ -79,7 +82,8 @@ class PoseRefinement:
     joints (P, 17, 3), valid (P, 17) (joint observed by a view or LiDAR),
     cost (P,) final eq.-7 cost, iterations (P,), converged (P,),
     covariance (P, 51, 51) = (Hessian / 2)^-1 at the solution (Laplace approximation; the
-    PD-guarded Hessian where the exact one is not positive definite).
+    PD-guarded Hessian where the exact one is not positive definite), or, if `refine_poses`
+    was given cov_map G (P, r, 51), only its projection G_p Cov_p G_p^T (P, r, r).
     """
 
     joints: np.ndarray
@@ -90,8 +94,10 @@ class PoseRefinement:
     covariance: np.ndarray
 
     def joint_cov(self) -> np.ndarray:
-        """Marginal covariance of each joint (P, 17, 3, 3)."""
+        """Marginal covariance of each joint (P, 17, 3, 3) (needs the full covariance)."""
         p = self.joints.shape[0]
+        if self.covariance.shape[1:] != (3 * NJ, 3 * NJ):
+            raise ValueError("joint_cov needs the full covariance (refine_poses without cov_map)")
         c = self.covariance.reshape(p, NJ, 3, NJ, 3)
         return c[:, np.arange(NJ), :, np.arange(NJ), :].transpose(1, 0, 2, 3)
 
@@ -304,6 +310,7 @@ def refine_poses(
     unobserved_sigma: float = 0.5,
     method: str = "compiled",
     lidar_person=None,
+    cov_map=None,
 ) -> PoseRefinement:
     """Minimise eq. 7 for every person (see module docstring).
 
@@ -316,6 +323,9 @@ def refine_poses(
     model predicts less than that; `converged` is False for people that hit max_iter.
     method: "compiled" (the block-sparse numba kernel, `mle_kernel`) or "numpy" (the dense
     reference `_newton_reference`, same algorithm step for step).
+    cov_map G (P, r, 51) or None: with it `covariance` is only the projected Laplace covariance
+    G_p Cov_p G_p^T (P, r, r) (the compiled kernel then solves r systems instead of inverting
+    the Hessian), e.g. the covariance of r linear functions of the joints.
     """
     p = int(n_persons)
     if p < 0:
@@ -325,32 +335,47 @@ def refine_poses(
     if method not in ("compiled", "numpy"):
         raise ValueError(f"method must be 'compiled' or 'numpy', got {method!r}")
     init = _check("init", np.asarray(init, dtype=float), (p, NJ, 3))
+    if cov_map is not None:
+        cov_map = np.asarray(cov_map, dtype=float)
+        r = cov_map.shape[1] if cov_map.ndim == 3 else 0
+        cov_map = np.ascontiguousarray(_check("cov_map", cov_map, (p, r, 3 * NJ)))
     q = quadratic_data(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
                        lidar_person)
     if p == 0:
         z = np.zeros(0)
+        r = 3 * NJ if cov_map is None else cov_map.shape[1]
         return PoseRefinement(init.copy(), np.zeros((0, NJ), bool), z, np.zeros(0, int), np.zeros(0, bool),
-                              np.zeros((0, 3 * NJ, 3 * NJ)))
+                              np.zeros((0, r, r)))
     prob = _Problem(q, bone_lengths, bone_sigma, init, unobserved_sigma)
     if method == "numpy":
-        return _newton_reference(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol)
-    return _newton_compiled(prob, init, max_iter, tol)
+        return _newton_reference(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol, cov_map)
+    return _newton_compiled(prob, init, max_iter, tol, cov_map)
 
 
 _S = _kernel.elimination_structure(BONES, NJ)  # block structure of the Cholesky factor (see mle_kernel)
 _IA64, _IB64 = _IA.astype(np.int64), _IB.astype(np.int64)
+_NO_MAP = np.zeros((0, 0, 3 * NJ))  # newton_batch's unused G without a cov_map
 
 
-def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float) -> PoseRefinement:
+def project_covariance(G: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """G Cov G^T (P, r, r) of maps G (P, r, 51) and covariances Cov (P, 51, 51), two batched
+    matrix products (a three-operand einsum would loop naively over all five indices)."""
+    return np.matmul(np.matmul(G, cov), np.swapaxes(G, 1, 2))
+
+
+def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float,
+                     cov_map: np.ndarray | None = None) -> PoseRefinement:
     """`_newton_reference`'s algorithm in the compiled block-sparse kernel (`mle_kernel.newton_batch`).
-    init (P, 17, 3). Covariances the kernel could not factorise (not reachable with positive
-    definite data terms) fall back to `_laplace_cov`."""
+    init (P, 17, 3), cov_map (P, r, 51) (C-contiguous) or None (see `refine_poses`). Covariances
+    the kernel could not factorise (not reachable with positive definite data terms) fall back
+    to `_laplace_cov` (projected by `project_covariance`)."""
     p = prob.p
     x = np.empty((p, NJ, 3))
     cost = np.empty(p)
     iters = np.empty(p, dtype=np.int64)
     conv = np.empty(p, dtype=bool)
-    cov = np.empty((p, 3 * NJ, 3 * NJ))
+    r = 3 * NJ if cov_map is None else cov_map.shape[1]
+    cov = np.empty((p, r, r))
     cov_ok = np.empty(p, dtype=bool)
     S = _S
     _kernel.newton_batch(
@@ -358,18 +383,23 @@ def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float
         np.ascontiguousarray(prob.k, dtype=float), np.ascontiguousarray(prob.l), np.ascontiguousarray(prob.w2),
         np.ascontiguousarray(init, dtype=float), int(max_iter), float(tol), _IA64, _IB64,
         S["joint_at"], S["comp_ptr"], S["col_ptr"], S["ent_row"], S["upd_ptr"], S["upd_a"], S["upd_b"],
-        S["upd_t"], S["bone_ent"], x, cost, iters, conv, cov, cov_ok,
+        S["upd_t"], S["bone_ent"], _NO_MAP if cov_map is None else cov_map, cov_map is not None,
+        x, cost, iters, conv, cov, cov_ok,
     )
     if not cov_ok.all():
         bad = np.flatnonzero(~cov_ok)
-        cov[bad] = _laplace_cov(prob.select(bad), x[bad].reshape(bad.size, -1),
-                                np.zeros((bad.size, 3 * NJ, 3 * NJ)), np.zeros(bad.size, bool))
+        full = _laplace_cov(prob.select(bad), x[bad].reshape(bad.size, -1),
+                            np.zeros((bad.size, 3 * NJ, 3 * NJ)), np.zeros(bad.size, bool))
+        cov[bad] = full if cov_map is None else project_covariance(cov_map[bad], full)
     return PoseRefinement(joints=x, valid=prob.observed.copy(), cost=cost, iterations=iters, converged=conv,
                           covariance=cov)
 
 
-def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float) -> PoseRefinement:
+def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float,
+                      cov_map: np.ndarray | None = None) -> PoseRefinement:
     """Damped Newton batched over people (the numpy reference of the compiled kernel).
+    x (P, 51) start; cov_map (P, r, 51) or None: the full Laplace covariance, then projected
+    by `project_covariance` (see `refine_poses`).
 
     Levenberg-Marquardt damping lambda diag(H), Nielsen's update of lambda from the gain
     ratio rho = actual / predicted decrease. Far from the minimum the Hessian is the
@@ -496,13 +526,14 @@ def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float) 
         out_x[idx], out_H[idx] = x, H
         for k, i in enumerate(idx):
             out_cost[i], out_iters[i], out_hex[i] = cost[k], iters[k], h_exact[k]
+    cov = _laplace_cov(prob, out_x, out_H, out_hex)
     return PoseRefinement(
         joints=out_x.reshape(p, NJ, 3),
         valid=prob.observed.copy(),
         cost=out_cost,
         iterations=out_iters,
         converged=out_conv,
-        covariance=_laplace_cov(prob, out_x, out_H, out_hex),
+        covariance=cov if cov_map is None else project_covariance(cov_map, cov),
     )
 
 

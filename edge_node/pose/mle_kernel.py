@@ -335,12 +335,12 @@ def _inverse_columns(Ld, Lo, c, c1, col_ptr, ent_row, Y):  # pragma: no cover - 
 
 
 @njit(cache=True)
-def _covariance(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_b, upd_t, bone_ent,
-                Ld, Lo, Y, Dg, Mg, x, A2, m, k, l, w2, ia, ib, g, cov):  # pragma: no cover - compiled
-    """Laplace covariance (H / 2 + 1e-12 I)^-1 into cov (51, 51) (zero between components),
-    component by component; a component whose exact Hessian is not positive definite takes
-    the guarded one (evaluated at x into Dg, Mg). False if even that fails (the caller then
-    uses the numpy reference). Y (17, 3, 3) scratch."""
+def _laplace_factor(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_b, upd_t, bone_ent,
+                    Ld, Lo, Dg, Mg, x, A2, m, k, l, w2, ia, ib, g):  # pragma: no cover - compiled
+    """Block Cholesky S = L L^T of S = H / 2 + 1e-12 I into Ld, Lo (every component; the
+    components' blocks are disjoint), H the exact Hessian (D, M); a component whose exact
+    Hessian is not positive definite takes the guarded one (evaluated at x into Dg, Mg).
+    False if even that fails (the caller then uses the numpy reference)."""
     guarded = False
     for ci in range(comp_ptr.shape[0] - 1):
         c0, c1 = comp_ptr[ci], comp_ptr[ci + 1]
@@ -353,6 +353,16 @@ def _covariance(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_
             if not factor(Dg, Mg, 0.5, 0.0, 1e-12, c0, c1, joint_at, col_ptr, ent_row, upd_ptr, upd_a,
                           upd_b, upd_t, bone_ent, Ld, Lo):
                 return False
+    return True
+
+
+@njit(cache=True)
+def _covariance(Ld, Lo, joint_at, comp_ptr, col_ptr, ent_row, Y, cov):  # pragma: no cover - compiled
+    """Laplace covariance S^-1 = (H / 2 + 1e-12 I)^-1 into cov (51, 51) (zero between
+    components) from the factor of `_laplace_factor`, column block by column block
+    (`_inverse_columns`, the lower triangle mirrored). Y (17, 3, 3) scratch."""
+    for ci in range(comp_ptr.shape[0] - 1):
+        c0, c1 = comp_ptr[ci], comp_ptr[ci + 1]
         for c in range(c0, c1):
             _inverse_columns(Ld, Lo, c, c1, col_ptr, ent_row, Y)
             jc = joint_at[c]
@@ -363,20 +373,52 @@ def _covariance(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_
                         v = Y[r, i, q]
                         cov[3 * jr + i, 3 * jc + q] = v
                         cov[3 * jc + q, 3 * jr + i] = v
-    return True
+
+
+@njit(cache=True)
+def _projected_covariance(Ld, Lo, joint_at, comp_ptr, col_ptr, ent_row, G, Z, y, C):  # pragma: no cover - compiled
+    """Projected Laplace covariance C (r, r) = G S^-1 G^T, S = H / 2 + 1e-12 I, of the linear
+    map G (r, 51) from the factor of `_laplace_factor`: r block solves instead of S^-1,
+
+        Z_i = S^-1 g_i  (g_i = row i of G),   C_ij = C_ji = g_j . Z_i  (j <= i).
+
+    Z (r, 51) and y (17, 3) scratch."""
+    r = G.shape[0]
+    nj = joint_at.shape[0]
+    for i in range(r):
+        for c in range(nj):
+            jc = joint_at[c]
+            for q in range(3):
+                y[c, q] = G[i, 3 * jc + q]
+        for ci in range(comp_ptr.shape[0] - 1):
+            solve(Ld, Lo, comp_ptr[ci], comp_ptr[ci + 1], col_ptr, ent_row, y)
+        for c in range(nj):
+            jc = joint_at[c]
+            for q in range(3):
+                Z[i, 3 * jc + q] = y[c, q]
+    for i in range(r):
+        for j in range(i + 1):
+            v = 0.0
+            for t in range(G.shape[1]):
+                v += G[j, t] * Z[i, t]
+            C[i, j] = v
+            C[j, i] = v
 
 
 @njit(f"void({_F8_4}, {_F8_3}, {_F8_1}, {_F8_2}, {_F8_2}, {_F8_3}, int64, float64, {_I8_1}, {_I8_1}, "
       f"{_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, {_I8_1}, "
-      f"{_F8_3}, {_F8_1}, int64[::1], boolean[::1], {_F8_3}, boolean[::1])", cache=True)
+      f"{_F8_3}, boolean, {_F8_3}, {_F8_1}, int64[::1], boolean[::1], {_F8_3}, boolean[::1])", cache=True)
 def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr, col_ptr, ent_row,
-                 upd_ptr, upd_a, upd_b, upd_t, bone_ent, out_x, out_cost, out_iters, out_conv, out_cov,
-                 out_cov_ok):  # pragma: no cover - compiled
+                 upd_ptr, upd_a, upd_b, upd_t, bone_ent, G, project, out_x, out_cost, out_iters, out_conv,
+                 out_cov, out_cov_ok):  # pragma: no cover - compiled
     """Damped Newton for P people, one after the other (see `mle._newton_reference`, step for step).
 
     A2 (P, 17, 3, 3) = 2 A, m (P, 17, 3), k (P,), l and w2 = 2 w (P, B), x0 (P, 17, 3) ->
-    out_x (P, 17, 3), out_cost (P,), out_iters (P,), out_conv (P,), out_cov (P, 51, 51)
-    (Laplace covariance), out_cov_ok (P,) (False: the covariance must be computed elsewhere).
+    out_x (P, 17, 3), out_cost (P,), out_iters (P,), out_conv (P,), out_cov the Laplace
+    covariance Cov = (H / 2 + 1e-12 I)^-1: (P, 51, 51), or with project its projection
+    G_p Cov G_p^T (P, r, r) by the maps G (P, r, 51) (r solves instead of Cov; without
+    project G is not read and may be empty), out_cov_ok (P,) (False: the covariance must be
+    computed elsewhere).
 
     Per iteration: delta = -(H + lam diag(H))^-1 g (if the exact Hessian is not positive
     definite, the guarded one for this step); pred = (lam delta^T diag(H) delta - g.delta) / 2;
@@ -402,6 +444,7 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
     Lo = np.empty((max(ne, 1), 3, 3))
     y = np.empty((nj, 3))
     Y = np.empty((nj, 3, 3))
+    Z = np.empty((G.shape[1], 3 * nj))
     delta = np.zeros((nj, 3))
     xt = np.empty((nj, 3))
     for p in range(P):
@@ -456,12 +499,16 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
         out_cost[p] = cost
         out_iters[p] = it
         out_conv[p] = conv
-        # Laplace covariance from the exact Hessian at the solution
+        # Laplace covariance (or its projection) from the exact Hessian at the solution
         derivatives(x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, True, D, M, g)
         out_cov[p, :, :] = 0.0
-        out_cov_ok[p] = _covariance(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_b,
-                                    upd_t, bone_ent, Ld, Lo, Y, Dg, Mg, x, A2[p], m[p], k[p], l[p], w2[p],
-                                    ia, ib, gg, out_cov[p])
+        ok = _laplace_factor(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_b, upd_t,
+                             bone_ent, Ld, Lo, Dg, Mg, x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, gg)
+        out_cov_ok[p] = ok
+        if ok and project:
+            _projected_covariance(Ld, Lo, joint_at, comp_ptr, col_ptr, ent_row, G[p], Z, y, out_cov[p])
+        elif ok:
+            _covariance(Ld, Lo, joint_at, comp_ptr, col_ptr, ent_row, Y, out_cov[p])
 
 
 # ----------------------------------------------------------------------------------------------

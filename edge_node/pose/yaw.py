@@ -10,8 +10,9 @@ h = (nose - mean(shoulders))_xy, which helps when the torso is seen edge-on:
     yaw = atan2(F_y, F_x),  F = f + w_head h,   w_head = 1
 
 The variance propagates the joints' covariance (P, 51, 51) through the
-linear map x -> F: var = g^T Cov_F g, g = (-F_y, F_x) / |F|^2; without a
-covariance it is (0.15 rad)^2. A torso without both pairs falls back to
+linear map x -> F = L x (`yaw_map`): var = g^T Cov_F g, Cov_F = L Cov L^T,
+g = (-F_y, F_x) / |F|^2 (a caller whose solver projected the covariance
+itself passes Cov_F); without a covariance it is (0.15 rad)^2. A torso without both pairs falls back to
 what is available; a person with nothing usable gets yaw 0, variance pi^2.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from edge_node.pose.mle import project_covariance
 from schemas.skeleton import L_SHOULDER, NOSE, R_SHOULDER
 
 W_HEAD = 1.0
@@ -45,7 +47,7 @@ _PA = np.array([a for a, _ in PAIRS])
 _PB = np.array([b for _, b in PAIRS])
 
 
-def _yaw_map(valid: np.ndarray) -> np.ndarray:
+def yaw_map(valid: np.ndarray) -> np.ndarray:
     """Linear map (P, 2, 51) from the flattened joints to F for each person's valid joints:
     the sum of the term maps whose joints are all valid."""
     p = valid.shape[0]
@@ -55,24 +57,31 @@ def _yaw_map(valid: np.ndarray) -> np.ndarray:
     return (use @ _TERM_MAPS).reshape(p, 2, 51)
 
 
-def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | None = None):
-    """joints (P, 17, 3), valid (P, 17), covariance (P, 51, 51) or None -> (yaw (P,), yaw_var (P,))."""
+def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | None = None, *,
+              torso_cov: np.ndarray | None = None):
+    """joints (P, 17, 3), valid (P, 17), covariance (P, 51, 51) or None -> (yaw (P,), yaw_var (P,)).
+
+    torso_cov (P, 2, 2): instead of covariance, the covariance of F already projected,
+    Cov_F = L Cov L^T with L = yaw_map(valid) (e.g. `refine_poses(cov_map=L)`)."""
     joints = np.asarray(joints, dtype=float)
     valid = np.asarray(valid, dtype=bool)
     if joints.ndim != 3 or joints.shape[1:] != (17, 3) or valid.shape != joints.shape[:2]:
         raise ValueError(f"joints must be (P, 17, 3) and valid (P, 17), got {joints.shape} and {valid.shape}")
     p = joints.shape[0]
-    L = _yaw_map(valid)
+    if covariance is not None and torso_cov is not None:
+        raise ValueError("pass covariance or torso_cov, not both")
+    if torso_cov is not None and np.shape(torso_cov) != (p, 2, 2):
+        raise ValueError(f"torso_cov must be ({p}, 2, 2), got {np.shape(torso_cov)}")
+    L = yaw_map(valid)
     F = np.einsum("pij,pj->pi", L, joints.reshape(p, 51))
     n2 = np.sum(F * F, axis=1)
     usable = n2 > 1e-6
     yaw = np.where(usable, np.arctan2(F[:, 1], F[:, 0]), 0.0)
-    if covariance is not None:
-        # Cov_F = L Cov L^T (P, 2, 2), two batched matrix products (a three-operand einsum
-        # would loop naively over all five indices)
-        C = np.matmul(np.matmul(L, np.asarray(covariance, dtype=float)), np.swapaxes(L, 1, 2))
+    if covariance is not None:  # Cov_F = L Cov L^T (P, 2, 2)
+        torso_cov = project_covariance(L, np.asarray(covariance, dtype=float))
+    if torso_cov is not None:
         g = np.stack([-F[:, 1], F[:, 0]], -1) / np.maximum(n2, 1e-12)[:, None]
-        var = np.einsum("pi,pij,pj->p", g, C, g)
+        var = np.einsum("pi,pij,pj->p", g, np.asarray(torso_cov, dtype=float), g)
     else:
         var = np.full(p, 0.15**2)
     var = np.where(usable, np.clip(var, 1e-6, np.pi**2), np.pi**2)
