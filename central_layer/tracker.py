@@ -36,6 +36,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field, replace
+from operator import attrgetter
 from typing import Callable
 
 import numpy as np
@@ -62,6 +63,14 @@ STOP_TAU_S = 0.2
 # and out of it (split evenly: restart steadily / as a manoeuvre). Measured on
 # `bench delay`: larger rates into it drag steady walkers' extrapolations back.
 STOP_RATES_HZ = (0.05, 1.0)
+
+
+def _scatter(trs: list, xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:
+    """Give track k of `trs` (K) row k of a batch: xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M), x (K, 5), P (K, 5, 5).
+
+    The rows are views into the batch (no copies; nothing writes a track's arrays in place, see Track.copy)."""
+    for tr, xs_k, Ps_k, mu_k, x_k, P_k in zip(trs, xs, Ps, mu, x, P):
+        tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs_k, Ps_k, mu_k, x_k, P_k
 
 
 def _sqrt(p: float) -> float:
@@ -97,10 +106,15 @@ class Track:
         self.x, self.P = x[0], P[0]
 
     def copy(self) -> "Track":
-        """A copy with its own arrays and `recent` (dataclasses.replace without its per-call field introspection)."""
+        """A copy with its own scalars and `recent`, sharing the arrays (copy-on-write).
+
+        Sharing is safe because no array of a track is ever written in place: the
+        filter replaces xs, Ps, mu, x, P by new arrays (`_flip` and `_yaw_usable`
+        copy before they modify). This makes the tracker's per-group snapshot
+        (`_State.copy`) a few attribute copies instead of five array copies per track.
+        """
         c = object.__new__(Track)
         c.__dict__.update(self.__dict__)
-        c.xs, c.Ps, c.mu, c.x, c.P = self.xs.copy(), self.Ps.copy(), self.mu.copy(), self.x.copy(), self.P.copy()
         c.recent = dict(self.recent)
         return c
 
@@ -162,20 +176,21 @@ def fusion_params(cfg: TrackerConfig, mle=None, **overrides) -> FusionParams:
     return FusionParams.from_mle(mle, **base) if mle is not None else FusionParams(**base)
 
 
-@dataclass
 class _Entry:
-    """A frame kept in the history, keyed by (corrected stamp, node, raw stamp)."""
+    """A frame kept in the history at corrected stamp t, keyed by (corrected stamp, node, raw stamp).
 
-    t: float
-    frame: NodeFrame
+    The key is built once here: bisection, re-filtering and pruning compare it many times per step.
+    """
 
-    @property
-    def key(self) -> tuple[float, str, float]:
-        return (self.t, self.frame.node_id, self.frame.stamp)
+    __slots__ = ("t", "frame", "key")
+
+    def __init__(self, t: float, frame: NodeFrame) -> None:
+        self.t = t
+        self.frame = frame
+        self.key: tuple[float, str, float] = (t, frame.node_id, frame.stamp)
 
 
-def _entry_key(e: _Entry) -> tuple[float, str, float]:
-    return e.key
+_entry_key = attrgetter("key")
 
 
 @dataclass
@@ -352,8 +367,9 @@ class Tracker:
         w = self.cfg.fusion_window_s
         # first processed group that the new data could change (join it, or come before it)
         g = len(self._groups)
+        t_join = t_new - w - 1e-12
         for i, (t0, t1, _) in enumerate(self._groups):
-            if t1 >= t_new - w - 1e-12:
+            if t1 >= t_join:
                 g = i
                 break
         if g < len(self._groups):
@@ -364,10 +380,11 @@ class Tracker:
             del self._snapshots[g:]
         else:
             t_start = t_new
-        todo = [e for e in self._entries if e.t >= t_start - 1e-12]
+        t_min = t_start - 1e-12
+        todo = [e for e in self._entries if e.t >= t_min]
         if g == len(self._groups) and self._groups:
             # nothing rolled back: only frames after the last processed group are new
-            last_keys = set(k for grp in self._groups for k in grp[2])
+            last_keys = {k for grp in self._groups for k in grp[2]}
             todo = [e for e in todo if e.key not in last_keys]
         for group in self._form_groups(todo):
             self._snapshots.append(self._state.copy())
@@ -382,13 +399,14 @@ class Tracker:
         """Greedy grouping in time order: one frame per node, all within fusion_window_s of the first."""
         groups: list[list[_Entry]] = []
         cur: list[_Entry] = []
+        nodes: set[str] = set()  # the nodes of cur
         for e in entries:
-            if cur and (
-                e.t - cur[0].t > self.cfg.fusion_window_s or any(c.frame.node_id == e.frame.node_id for c in cur)
-            ):
+            node = e.frame.node_id
+            if cur and (e.t - cur[0].t > self.cfg.fusion_window_s or node in nodes):
                 groups.append(cur)
-                cur = []
+                cur, nodes = [], set()
             cur.append(e)
+            nodes.add(node)
         if cur:
             groups.append(cur)
         return groups
@@ -403,9 +421,9 @@ class Tracker:
             del self._groups[:n]
             del self._snapshots[:n]
             self._entries = [e for e in self._entries if e.key not in dropped]
-            for k in [k for k in self._fused if any(x in dropped for x in k)]:
+            for k in [k for k in self._fused if not dropped.isdisjoint(k)]:
                 del self._fused[k]
-            self._observed = {k for k in self._observed if not any(x in dropped for x in k)}
+            self._observed = {k for k in self._observed if dropped.isdisjoint(k)}
 
     def _detections(self, group: list[_Entry], keys: tuple) -> Detections:
         d = self._fused.get(keys)
@@ -421,29 +439,28 @@ class Tracker:
         st = self._state
         t = det.stamp
         cfg = self.cfg
-        if st.t is not None and st.tracks:
-            self._predict_all(st.tracks, t - st.t)
+        batches = self._predict_all(st.tracks, None if st.t is None else t - st.t)
         st.t = t
         R_pos = det.position_cov
         matched_det = np.zeros(det.n, bool)
         pairs: list[tuple[Track, int]] = []
-        for c in (PERSON, ROBOT):
-            ti = [i for i, tr in enumerate(st.tracks) if tr.cls == c]
+        # per class, its tracks' predicted positions x[:, :2] (K, 2), covariances P[:, :2, :2] (K, 2, 2)
+        for c, (trs, x, P) in batches.items():
             di = np.flatnonzero(det.cls == c)
-            if not ti or di.size == 0:
+            if di.size == 0:
                 continue
-            tp = np.array([st.tracks[i].x[:2] for i in ti])
-            tP = np.array([st.tracks[i].P[:2, :2] for i in ti])
-            a = associate(tp, tP, np.zeros(len(ti)), det.position[di], R_pos[di], np.zeros(di.size), gate_chi2=cfg.gate_chi2)
-            for r, col in a.pairs:
-                pairs.append((st.tracks[ti[r]], int(di[col])))
-                matched_det[di[col]] = True
+            a = associate(x[:, :2], P[:, :2, :2], np.zeros(len(trs)), det.position[di], R_pos[di], np.zeros(di.size),
+                          gate_chi2=cfg.gate_chi2)
+            cols = di[a.pairs[:, 1]]  # matched detection rows
+            pairs.extend(zip([trs[r] for r in a.pairs[:, 0].tolist()], cols.tolist()))
+            matched_det[cols] = True
         if pairs:
             self._update_all(pairs, det, t)
         # births: an unmatched detection inside the gate of an existing track of its class is a
         # second detection of that object (e.g. a node's split or duplicate person), not a new one
-        taken = [tr for tr in st.tracks if tr.hits > 1]
-        for j in np.flatnonzero(~matched_det):
+        unmatched = np.flatnonzero(~matched_det)
+        taken = [tr for tr in st.tracks if tr.hits > 1] if unmatched.size else []
+        for j in unmatched:
             if det.score[j] < cfg.birth_min_score:
                 continue
             same = [tr for tr in taken if tr.cls == det.cls[j]]
@@ -463,7 +480,7 @@ class Tracker:
         keep = []
         for tr in st.tracks:
             stale = t - tr.last_update > self._timeout(tr)
-            lost = _sqrt(max(tr.P[0, 0], tr.P[1, 1])) > cfg.max_pos_sigma_m
+            lost = _sqrt(max(tr.P.item(0, 0), tr.P.item(1, 1))) > cfg.max_pos_sigma_m
             if stale or lost or not all(map(math.isfinite, tr.x.tolist())):
                 self.counters["deletions"] += 1
                 continue
@@ -495,21 +512,30 @@ class Tracker:
         tr.refresh()
         return tr
 
-    def _predict_all(self, tracks: list[Track], dt: float) -> None:
-        """IMM prediction of every track by dt, batched per class."""
+    def _predict_all(self, tracks: list[Track], dt: float | None) -> dict[int, tuple[list[Track], np.ndarray, np.ndarray]]:
+        """IMM prediction of every track by dt (None: not predicted, no filter time yet), batched per class.
+
+        Returns per class present: its tracks (in `tracks` order) and their combined states
+        x (K, 5), P (K, 5, 5) (the kernel's batch output, which association reuses).
+        """
+        batches = {}
         for c in (PERSON, ROBOT):
             trs = [tr for tr in tracks if tr.cls == c]
             if not trs:
                 continue
-            xs, Ps, mu, x, P = imm.predict_combined(
-                np.array([tr.xs for tr in trs]),
-                np.array([tr.Ps for tr in trs]),
-                np.array([tr.mu for tr in trs]),
-                dt,
-                self._models[c],
-            )
-            for k, tr in enumerate(trs):
-                tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs[k], Ps[k], mu[k], x[k], P[k]
+            if dt is None:
+                x, P = np.array([tr.x for tr in trs]), np.array([tr.P for tr in trs])
+            else:
+                xs, Ps, mu, x, P = imm.predict_combined(
+                    np.array([tr.xs for tr in trs]),
+                    np.array([tr.Ps for tr in trs]),
+                    np.array([tr.mu for tr in trs]),
+                    dt,
+                    self._models[c],
+                )
+                _scatter(trs, xs, Ps, mu, x, P)
+            batches[c] = (trs, x, P)
+        return batches
 
     def _yaw_usable(self, tr: Track, det: Detections, j: int) -> bool:
         """Yaw gate: an innovation beyond yaw_gate_chi2 (a front/back flip) updates position only.
@@ -520,8 +546,8 @@ class Tracker:
         """
         if not det.yaw_valid[j]:
             return False
-        nu_yaw = _wrap(float(det.yaw[j] - tr.x[2]))
-        s_yaw = tr.P[2, 2] + det.yaw_var[j]
+        nu_yaw = _wrap(det.yaw.item(j) - tr.x.item(2))
+        s_yaw = tr.P[2, 2] + det.yaw_var[j]  # numpy scalars: a zero divides to inf, as it always did
         if nu_yaw * nu_yaw / s_yaw <= self.cfg.yaw_gate_chi2:
             tr.yaw_rejects = 0
             return True
@@ -547,12 +573,13 @@ class Tracker:
         for tr, j in pairs:
             if n_members <= j:
                 continue
-            v, yaw = float(tr.x[3]), float(tr.x[2])
+            yaw, v = tr.x.item(2), tr.x.item(3)
             u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
             recent = tr.recent
             take = tr.confirmed and evidence
             for m in det.members[j]:
-                hist = recent.get(m.node_id, ())
+                node, stamp = m.node_id, m.stamp
+                hist = recent.get(node, ())  # a tuple of <= 3 detections
                 if take and hist:
                     # the velocity the track had before the earliest of these detections:
                     # independent of their noise (a velocity that already saw them is correlated with it)
@@ -568,8 +595,8 @@ class Tracker:
                                     pj = (1.0 - w) * p1 + w * m.position
                                     Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
                                     self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
-                if not hist or hist[-1][0] <= m.stamp:
-                    recent[m.node_id] = (tuple(hist) + ((m.stamp, m.position, m.cov, u),))[-3:]
+                if not hist or hist[-1][0] <= stamp:
+                    recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-3:]
         # the yaw gate of every pair first (it may flip a track's heading or open its yaw variance;
         # each pair touches only its own track)
         yaw_ok = [self._yaw_usable(tr, det, j) for tr, j in pairs]
@@ -587,12 +614,11 @@ class Tracker:
                 xs, Ps, mu, det.position, det.position_cov, det.yaw, det.yaw_var,
                 [pairs[n][1] for n in rows], [yaw_ok[n] for n in rows], _NO_YAW_VAR,
             )
-            for k, n in enumerate(rows):
-                tr = trs[n]
-                tr.xs, tr.Ps, tr.mu, tr.x, tr.P = xs1[k], Ps1[k], mu1[k], x[k], P[k]
+            _scatter([trs[n] for n in rows], xs1, Ps1, mu1, x, P)
         for tr in trs:
             # canonical heading: a track clearly moving backwards has its yaw reversed
-            if tr.x[3] < -2.0 * _sqrt(tr.P[3, 3]) and tr.x[3] < -0.2:
+            v = tr.x.item(3)
+            if v < -2.0 * _sqrt(tr.P.item(3, 3)) and v < -0.2:
                 self._flip(tr)
             tr.hits += 1
             tr.last_update = max(tr.last_update, t)
@@ -601,6 +627,9 @@ class Tracker:
 
     @staticmethod
     def _flip(tr: Track) -> None:
-        for j in range(tr.xs.shape[0]):
-            tr.xs[j], tr.Ps[j] = ekf.flip_heading(tr.xs[j], tr.Ps[j])
+        # into new arrays: snapshots share the track's arrays (Track.copy)
+        xs, Ps = tr.xs.copy(), tr.Ps.copy()
+        for j in range(xs.shape[0]):
+            xs[j], Ps[j] = ekf.flip_heading(xs[j], Ps[j])
+        tr.xs, tr.Ps = xs, Ps
         tr.refresh()
