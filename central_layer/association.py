@@ -65,7 +65,16 @@ def gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, *, gate_chi2: float, gate_m: float
 
 def _hungarian(cost: np.ndarray, admissible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-cost assignment rows (K,), cols (K,) int64 of cost (N, M) with the inadmissible
-    entries priced out (_BIG); the caller keeps only its admissible pairs."""
+    entries priced out (_BIG); the caller keeps only its admissible pairs.
+
+    When the admissible pairs are disjoint (the usual instant: well separated objects), they are
+    the admissible part of the assignment without solving it (`fusion_kernel.disjoint_pairs`);
+    admissible (N, M) must then be a C-contiguous bool array."""
+    k_max = min(admissible.shape)
+    rows, cols = np.empty(k_max, np.int64), np.empty(k_max, np.int64)
+    k = _kernel.disjoint_pairs(admissible, rows, cols)
+    if k >= 0:
+        return rows[:k], cols[:k]
     rows, cols = linear_sum_assignment(np.where(admissible, cost, _BIG))
     return rows.astype(np.int64, copy=False), cols.astype(np.int64, copy=False)
 
@@ -75,10 +84,11 @@ def gated_assignment(cost: np.ndarray, admissible: np.ndarray) -> Assignment:
     n, m = cost.shape
     if n == 0 or m == 0:
         return Assignment(np.zeros((0, 2), np.int64), np.arange(n), np.arange(m))
+    admissible = np.ascontiguousarray(admissible, bool)
     rows, cols = _hungarian(cost, admissible)
     pairs = np.empty((rows.shape[0], 2), np.int64)
     free_r, free_c = np.empty(n, bool), np.empty(m, bool)
-    k = _kernel.split_assignment(rows, cols, np.ascontiguousarray(admissible, bool), pairs, free_r, free_c)
+    k = _kernel.split_assignment(rows, cols, admissible, pairs, free_r, free_c)
     return Assignment(pairs[:k], np.flatnonzero(free_r), np.flatnonzero(free_c))
 
 
@@ -124,6 +134,10 @@ def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.nda
     clusters in row order, and every cluster's information form and estimate is updated:
 
         Lambda = sum_i C_i^-1,  eta = sum_i C_i^-1 p_i,  C = Lambda^-1,  p = C eta.
+
+    The nodes whose admissible pairs are disjoint (their matches without an assignment problem,
+    `_hungarian`) are merged in one kernel call (`fusion_kernel.merge_disjoint_nodes`); only a node
+    with competing pairs returns here for `linear_sum_assignment`.
     """
     pos, cov, cls = _rows2(pos), _rows22(cov), _classes(cls)
     gate_chi2, gate_m = float(gate_chi2), float(gate_m)
@@ -134,20 +148,24 @@ def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.nda
     c_cls = np.zeros(n, np.int64)
     c_pos, c_cov = np.zeros((n, 2)), np.zeros((n, 2, 2))
     cid = np.full(n, -1, np.int64)
-    nc = 0
-    for k in range(len(offs) - 1):
-        a, b = int(offs[k]), int(offs[k + 1])
-        if a == b:
-            continue
-        cost, adm = np.empty((nc, b - a)), np.empty((nc, b - a), bool)
-        if nc:
-            _kernel.gated_costs(c_pos[:nc], c_cov[:nc], c_cls[:nc], pos[a:b], cov[a:b], cls[a:b], gate_chi2, gate_m,
-                                cost, adm)
-            rows, cols = _hungarian(cost, adm)
-        else:
-            rows = cols = _NO_INDEX
-        nc = _kernel.merge_node(rows, cols, adm, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov, cid, nc)
-    return Clusters(cid, c_pos[:nc], c_cov[:nc], c_cls[:nc])
+    offs = np.ascontiguousarray(offs, np.int64)
+    nc, k, K = np.zeros(1, np.int64), 0, len(offs) - 1
+    while True:
+        # the nodes whose matches are the disjoint admissible pairs, in one kernel call
+        k = _kernel.merge_disjoint_nodes(pos, cov, cls, offs, k, gate_chi2, gate_m, info, infop, c_info, c_infop,
+                                         c_cls, c_pos, c_cov, cid, nc)
+        if k == K:
+            break
+        # node k needs the assignment (`_hungarian`)
+        a, b, n0 = int(offs[k]), int(offs[k + 1]), int(nc[0])
+        cost, adm = np.empty((n0, b - a)), np.empty((n0, b - a), bool)
+        _kernel.gated_costs(c_pos[:n0], c_cov[:n0], c_cls[:n0], pos[a:b], cov[a:b], cls[a:b], gate_chi2, gate_m,
+                            cost, adm)
+        rows, cols = _hungarian(cost, adm)
+        nc[0] = _kernel.merge_node(rows, cols, adm, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov, cid, n0)
+        k += 1
+    n_c = int(nc[0])
+    return Clusters(cid, c_pos[:n_c], c_cov[:n_c], c_cls[:n_c])
 
 
 def cluster_rows_reference(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *,
@@ -218,8 +236,6 @@ def cluster_across_nodes(
         clusters[c].append((k, n - int(offs[k])))
     return clusters
 
-
-_NO_INDEX = np.zeros(0, np.int64)
 
 
 def _writeable(a: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ operations: numpy would spend its time in call overhead).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from itertools import accumulate
 from typing import Callable
 
@@ -101,9 +102,13 @@ except ImportError:  # pragma: no cover - depends on the edge package being inst
     _edge_mle = None
 
 
+@cache  # resolved once: an import statement per call costs microseconds
 def _edge_solver():
+    """The edge solver's entry for checked arrays (`refine_poses_checked`): every float of a node
+    frame was checked finite by the wire codec (or computed by the edge pipeline), and the view and
+    LiDAR person indices are built here in range."""
     try:
-        from edge_node.pose.mle import refine_poses
+        from edge_node.pose.mle import refine_poses_checked as refine_poses
     except ImportError as exc:  # pragma: no cover - depends on the edge package being installed
         raise ImportError(
             "multi-view fusion needs edge_node.pose.mle.refine_poses (the edge node's pose solver); "
@@ -112,12 +117,14 @@ def _edge_solver():
     return refine_poses
 
 
-def _edge_yaw():
-    from edge_node.pose.yaw import torso_yaw, yaw_map
+@cache
+def _edge_yaw_map():
+    from edge_node.pose.yaw import ALL_VALID_MAP
 
-    return torso_yaw, yaw_map
+    return ALL_VALID_MAP
 
 
+@cache
 def _edge_bones():
     from edge_node.pose.anthropometry import bone_lengths_from_stature, bone_sigma
 
@@ -175,9 +182,10 @@ def multiview_refine(
     members' mean stature (`fusion_kernel.member_means`). Position = hip midpoint, yaw and its
     variance from the torso and the solver's Laplace covariance (`torso_yaw`), as on the edge
     node; of that covariance the yaw needs only Cov_F = L Cov L^T (Q, 2, 2) of its torso vector
-    F = L x (L = `yaw_map` (Q, 2, 51)), which the solver computes itself (`cov_map=L`: r = 2
-    solves instead of the 51 x 51 inverse). Every frame's views (and LiDAR sets) are gathered
-    at once, not person by person. solver: `refine_poses` or a callable with its signature.
+    F = L x (L (Q, 2, 51): `yaw_map` of all joints, the constant `ALL_VALID_MAP`), which the
+    solver computes itself (`cov_map=L`: r = 2 solves instead of the 51 x 51 inverse). Every
+    frame's views (and LiDAR sets) are gathered at once, not person by person. solver:
+    `refine_poses` or a callable with its signature (default `refine_poses_checked`).
     """
     Q = int(n_fused)
     solver = solver or _edge_solver()
@@ -204,9 +212,8 @@ def multiview_refine(
     lengths_of, sigma_of = _edge_bones()
     bone_lengths = lengths_of(mean_stature)
     bone_sigma = sigma_of(bone_lengths, params.bone_sigma_frac, params.bone_sigma_min_m)
-    yaw_of, yaw_map = _edge_yaw()
-    all_joints = np.ones((Q, J), bool)  # the yaw counts every joint of the fused skeleton
-    L = yaw_map(all_joints)
+    full_map = _edge_yaw_map()
+    L = np.repeat(full_map[None], Q, 0)  # the yaw counts every joint of the fused skeleton
     res = solver(
         vm,
         vc,
@@ -223,22 +230,21 @@ def multiview_refine(
         cov_map=L,
         **lidar,
     )
-    joints = np.asarray(res.joints, float)
+    joints = np.require(res.joints, float, ("C", "W"))  # the kernel's layout (no copy for the edge solver's)
     valid = np.asarray(res.valid, bool)
     cov_f = getattr(res, "covariance", None)  # Cov_F (Q, 2, 2)
-    finite = np.isfinite(joints.reshape(Q, -1)).all(axis=1)
-    if cov_f is not None:
-        cov_f = np.asarray(cov_f, float)
-        finite &= np.isfinite(cov_f.reshape(Q, -1)).all(axis=1)
+    has_cov = cov_f is not None
+    cov_f = np.require(cov_f, float, ("C", "W")) if has_cov else np.zeros((Q, 2, 2))
+    # position = hip midpoint (x_L + x_R) / 2, yaw = atan2(F_y, F_x), var = g^T Cov_F g
+    # (`fusion_kernel.skeleton_poses`); a skeleton or Cov_F with NaN / inf is not passed on: the
+    # pose of the zeroed skeleton (position 0, yaw 0, var pi^2), zero joints, not ok
+    finite, position, yaw, yaw_var = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
+    _kernel.skeleton_poses(joints, has_cov, cov_f, np.array(full_map), L_HIP, R_HIP, finite, position, yaw,
+                           yaw_var)
     ok = np.asarray(res.converged, bool) & finite
-    if not finite.all():  # never pass NaN / inf on: zero joints, identity covariance (Cov_F = L L^T)
+    if not finite.all():
         joints = np.where(finite[:, None, None], joints, 0.0)
-        if cov_f is not None:
-            cov_f = np.where(finite[:, None, None], cov_f, np.matmul(L, np.swapaxes(L, 1, 2)))
-    # position = hip midpoint:  p = (x_L + x_R) / 2
-    position = 0.5 * (joints[:, L_HIP, :2] + joints[:, R_HIP, :2])
-    yaw, yaw_var = yaw_of(joints, all_joints, torso_cov=cov_f)
-    return MultiviewResult(joints, valid, ok, position, np.asarray(yaw, float), np.asarray(yaw_var, float))
+    return MultiviewResult(joints, valid, ok, position, yaw, yaw_var)
 
 
 def _person_stack(frames: list[NodeFrame]):
@@ -331,8 +337,9 @@ def fuse_frames(
     # the node detections of each cluster, in row order
     order = np.argsort(cid, kind="stable")
     ids, st = [f.node_id for f in frames], [float(s) for s in stamps]
-    ms = [Member(ids[k], st[k], pos[r], cov[r]) for r, k in zip(order.tolist(), node_of[order].tolist())]
-    ends = np.cumsum(count).tolist()
+    pos_r, cov_r = list(pos), list(cov)  # the rows' views, made in one pass
+    ms = [Member(ids[k], st[k], pos_r[r], cov_r[r]) for r, k in zip(order.tolist(), node_of[order].tolist())]
+    ends = list(accumulate(count.tolist()))
     members = tuple(tuple(ms[a:b]) for a, b in zip([0] + ends[:-1], ends))
     out_cls = clusters.cls.astype(np.uint8)
     return Detections(t, out_p, out_C, out_yaw, out_yv, yaw_valid, out_cls, out_sc, members, out_j, out_jv)

@@ -129,6 +129,31 @@ def split_assignment(rows, cols, admissible, pairs, free_r, free_c):  # pragma: 
     return k
 
 
+@njit(f"int64({_B_2}, {_I8_1}, {_I8_1})", cache=True)
+def disjoint_pairs(admissible, rows, cols):  # pragma: no cover - compiled
+    """The admissible entries of admissible (N, M) as pairs rows[:k], cols[:k] (row-major order) if
+    they are disjoint (at most one per row and per column); returns k, or -1 if they are not.
+
+    Disjoint admissible pairs are the admissible part of every minimum-cost assignment on the
+    priced-out costs (`association._hungarian`): leaving one out adds an inadmissible entry,
+    which costs more than all admissible costs together. rows, cols: (min(N, M),) or longer.
+    """
+    col_used = np.zeros(admissible.shape[1], np.bool_)
+    k = 0
+    for r in range(admissible.shape[0]):
+        found = False
+        for c in range(admissible.shape[1]):
+            if admissible[r, c]:
+                if found or col_used[c]:
+                    return -1
+                found = True
+                col_used[c] = True
+                rows[k] = r
+                cols[k] = c
+                k += 1
+    return k
+
+
 @njit(f"int64({_I8_1}, {_I8_1}, {_B_2}, int64, {_F8_3}, {_F8_2}, {_I8_1}, {_F8_3}, {_F8_2}, {_I8_1}, "
       f"{_F8_2}, {_F8_3}, {_I8_1}, int64)", cache=True)
 def merge_node(rows, cols, admissible, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov, cid,
@@ -171,6 +196,38 @@ def merge_node(rows, cols, admissible, a, info, infop, cls, c_info, c_infop, c_c
         _inv2(c_info[r], c_cov[r])
         _matvec2(c_cov[r], c_infop[r], c_pos[r])
     return nc
+
+
+@njit(f"int64({_F8_2}, {_F8_3}, {_I8_1}, {_I8_1}, int64, float64, float64, {_F8_3}, {_F8_2}, {_F8_3}, {_F8_2}, "
+      f"{_I8_1}, {_F8_2}, {_F8_3}, {_I8_1}, {_I8_1})", cache=True)
+def merge_disjoint_nodes(pos, cov, cls, offs, k, gate_chi2, gate_m, info, infop, c_info, c_infop, c_cls, c_pos,
+                         c_cov, cid, nc):  # pragma: no cover - compiled
+    """`association.cluster_rows`' node loop from node k on, for as long as it needs no assignment:
+    node by node (offs (K + 1,) its rows), the gate of its detections against the nc[0] clusters so
+    far (`gated_costs`); when the admissible pairs are disjoint (`disjoint_pairs`, always for the
+    first clusters) they are the matches and `merge_node` merges the node. Returns the first node
+    whose admissible pairs are not disjoint (K: all merged); nc (1,) is updated in place.
+    """
+    K = offs.shape[0] - 1
+    while k < K:
+        a, b = offs[k], offs[k + 1]
+        m, n0 = b - a, nc[0]
+        if m > 0:
+            cost = np.empty((n0, m))
+            adm = np.empty((n0, m), np.bool_)
+            rows = np.empty(min(n0, m), np.int64)
+            cols = np.empty(min(n0, m), np.int64)
+            kk = 0
+            if n0 > 0:
+                gated_costs(c_pos[:n0], c_cov[:n0], c_cls[:n0], pos[a:b], cov[a:b], cls[a:b], gate_chi2, gate_m,
+                            cost, adm)
+                kk = disjoint_pairs(adm, rows, cols)
+                if kk < 0:
+                    return k
+            nc[0] = merge_node(rows[:kk], cols[:kk], adm, a, info, infop, cls, c_info, c_infop, c_cls, c_pos, c_cov,
+                               cid, n0)
+        k += 1
+    return k
 
 
 @njit(f"void({_I8_1}, {_I8_1}, {_B_1}, {_I8_1}, {_B_1}, {_I8_1}, {_I8_1}, {_B_1})", cache=True)
@@ -254,3 +311,59 @@ def member_means(q_of, joints, stature, init, mean_stature):  # pragma: no cover
             for i in range(3):
                 init[q, j, i] /= c
         mean_stature[q] /= c
+
+
+@njit(f"void({_F8_3}, boolean, {_F8_3}, {_F8_2}, int64, int64, {_B_1}, {_F8_2}, {_F8_1}, {_F8_1})", cache=True)
+def skeleton_poses(joints, has_cov, torso_cov, F_map, hip_l, hip_r, finite, position, yaw,
+                   yaw_var):  # pragma: no cover - compiled
+    """Planar pose of Q fused complete skeletons (`fusion.multiview_refine`; numpy reference:
+    the hip midpoint and `edge_node.pose.yaw.yaw_of_map` with L = F_map for every person).
+
+    joints (Q, 17, 3), torso_cov Cov_F (Q, 2, 2) if has_cov, F_map (2, 51) the torso vector's
+    map (`yaw.ALL_VALID_MAP`), hip joints hip_l, hip_r -> finite (Q,) (every joint and, with
+    has_cov, every Cov_F entry finite), position (Q, 2), yaw (Q,), yaw_var (Q,). Per person,
+    x = joints flattened:
+
+        position = (x_hip_l + x_hip_r)_xy / 2,  F = F_map x,  usable = |F|^2 > 1e-6,
+        yaw = arg(exp(i atan2(F_y, F_x))) (0 if not usable),  g = (-F_y, F_x) / max(|F|^2, 1e-12),
+        yaw_var = clip(g^T Cov_F g, 1e-6, pi^2) (without has_cov: 0.15^2; pi^2 if not usable).
+
+    A person that is not finite gets what its skeleton zeroed gives: position 0, yaw 0, yaw_var pi^2.
+    """
+    for q in range(joints.shape[0]):
+        ok = True
+        f0 = 0.0
+        f1 = 0.0
+        for j in range(joints.shape[1]):
+            for i in range(3):
+                x = joints[q, j, i]
+                ok = ok and math.isfinite(x)
+                f0 += F_map[0, 3 * j + i] * x
+                f1 += F_map[1, 3 * j + i] * x
+        C = torso_cov[q]
+        if has_cov:
+            for i in range(2):
+                for k in range(2):
+                    ok = ok and math.isfinite(C[i, k])
+        finite[q] = ok
+        if ok:
+            position[q, 0] = 0.5 * (joints[q, hip_l, 0] + joints[q, hip_r, 0])
+            position[q, 1] = 0.5 * (joints[q, hip_l, 1] + joints[q, hip_r, 1])
+        else:
+            position[q, 0] = 0.0
+            position[q, 1] = 0.0
+        n2 = f0 * f0 + f1 * f1
+        if not ok or not n2 > 1e-6:
+            yaw[q] = 0.0
+            yaw_var[q] = math.pi**2
+            continue
+        y = math.atan2(f1, f0)
+        yaw[q] = math.atan2(math.sin(y), math.cos(y))
+        if has_cov:
+            s = max(n2, 1e-12)
+            g0, g1 = -f1 / s, f0 / s
+            v = g0 * (C[0, 0] * g0 + C[0, 1] * g1) + g1 * (C[1, 0] * g0 + C[1, 1] * g1)
+            v = min(max(v, 1e-6), math.pi**2)
+        else:
+            v = 0.15**2
+        yaw_var[q] = v

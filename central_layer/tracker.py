@@ -569,34 +569,37 @@ class Tracker:
         # clock evidence (clock.py): a node's detection against another node's two
         # detections of the same track that bracket it in time, interpolated
         evidence = self.clock.estimate and self._fresh_group
-        n_members = len(det.members)
-        for tr, j in pairs:
-            if n_members <= j:
-                continue
-            yaw, v = tr.x.item(2), tr.x.item(3)
-            u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
-            recent = tr.recent
-            take = tr.confirmed and evidence
-            for m in det.members[j]:
-                node, stamp = m.node_id, m.stamp
-                hist = recent.get(node, ())  # a tuple of <= 3 detections
-                if take and hist:
-                    # the velocity the track had before the earliest of these detections:
-                    # independent of their noise (a velocity that already saw them is correlated with it)
-                    t1, p1, C1, u1 = hist[-1]
-                    span = m.stamp - t1
-                    if 0.0 < span <= _PAIR_GAP_S:
-                        for other, ohist in tr.recent.items():
-                            if other == m.node_id:
-                                continue
-                            for ti, pi, Ci, _ in ohist:
-                                if t1 < ti < m.stamp:
-                                    w = (ti - t1) / span
-                                    pj = (1.0 - w) * p1 + w * m.position
-                                    Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
-                                    self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
-                if not hist or hist[-1][0] <= stamp:
-                    recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-3:]
+        # the tracks' detection history (`Track.recent`) feeds only this evidence: not kept without
+        # clock estimation (`ClockOffsets.estimate`, fixed for a tracker's life)
+        if self.clock.estimate:
+            n_members = len(det.members)
+            for tr, j in pairs:
+                if n_members <= j:
+                    continue
+                yaw, v = tr.x.item(2), tr.x.item(3)
+                u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
+                recent = tr.recent
+                take = tr.confirmed and evidence
+                for m in det.members[j]:
+                    node, stamp = m.node_id, m.stamp
+                    hist = recent.get(node, ())  # a tuple of <= 3 detections
+                    if take and hist:
+                        # the velocity the track had before the earliest of these detections:
+                        # independent of their noise (a velocity that already saw them is correlated with it)
+                        t1, p1, C1, u1 = hist[-1]
+                        span = m.stamp - t1
+                        if 0.0 < span <= _PAIR_GAP_S:
+                            for other, ohist in tr.recent.items():
+                                if other == m.node_id:
+                                    continue
+                                for ti, pi, Ci, _ in ohist:
+                                    if t1 < ti < m.stamp:
+                                        w = (ti - t1) / span
+                                        pj = (1.0 - w) * p1 + w * m.position
+                                        Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
+                                        self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
+                    if not hist or hist[-1][0] <= stamp:
+                        recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-3:]
         # the yaw gate of every pair first (it may flip a track's heading or open its yaw variance;
         # each pair touches only its own track)
         yaw_ok = [self._yaw_usable(tr, det, j) for tr, j in pairs]

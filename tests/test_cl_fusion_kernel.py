@@ -150,3 +150,82 @@ def test_member_means_average_the_members():
         ref_j = joints[sel].mean(0) if sel.any() else np.zeros((17, 3))
         np.testing.assert_allclose(init[q], ref_j, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(st[q], stature[sel].mean() if sel.any() else 0.0, rtol=1e-13)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_disjoint_pairs_are_the_admissible_part_of_the_assignment(seed):
+    """Disjoint admissible pairs (at most one per row and column) = the admissible pairs of the
+    Hungarian assignment on the priced-out costs; any row or column with two gives -1."""
+    rng = np.random.default_rng(seed)
+    N, M = rng.integers(1, 9, 2)
+    cost = rng.normal(0, 5, (N, M))
+    adm = np.zeros((N, M), bool)
+    perm_r, perm_c = rng.permutation(N), rng.permutation(M)
+    k = int(rng.integers(0, min(N, M) + 1))
+    adm[perm_r[:k], perm_c[:k]] = True
+    rows, cols = np.empty(min(N, M), np.int64), np.empty(min(N, M), np.int64)
+    got = K.disjoint_pairs(adm, rows, cols)
+    r, c = linear_sum_assignment(np.where(adm, cost, _BIG))
+    keep = adm[r, c]
+    assert got == k
+    assert rows[:k].tolist() == r[keep].tolist() and cols[:k].tolist() == c[keep].tolist()
+    assert np.array_equal(np.flatnonzero(adm.ravel()), rows[:k] * M + cols[:k])  # row-major order
+    if k and M > 1:  # a second admissible entry in a row: not disjoint
+        adm[perm_r[0], (perm_c[0] + 1) % M] = True
+        assert K.disjoint_pairs(adm, rows, cols) == -1
+        adm[perm_r[0], (perm_c[0] + 1) % M] = False
+    if k and N > 1:  # ... or in a column
+        adm[(perm_r[0] + 1) % N, perm_c[0]] = True
+        assert K.disjoint_pairs(adm, rows, cols) == -1
+
+
+def test_skeleton_poses_equal_the_hip_midpoint_and_the_edge_yaw():
+    """`skeleton_poses` against numpy: the hip midpoint and `yaw_of_map` (the edge node's torso yaw)
+    with the all-joints map; non-finite skeletons or Cov_F give the zeroed skeleton's pose."""
+    from edge_node.pose.yaw import ALL_VALID_MAP, yaw_of_map
+    from schemas.skeleton import L_HIP, R_HIP
+
+    rng = np.random.default_rng(3)
+    Q = 9
+    joints = rng.normal(size=(Q, 17, 3))
+    joints[1] = 0.0  # degenerate torso: F = 0, not usable
+    A = rng.normal(size=(Q, 2, 2)) * 0.1
+    cov = A @ np.swapaxes(A, 1, 2)
+    cov[2] *= 1e-12  # variance clipped at 1e-6
+    cov[3] *= 1e6  # ... and at pi^2
+    joints[4, 7, 1] = np.nan
+    cov[5, 0, 1] = np.inf
+    L = np.repeat(ALL_VALID_MAP[None], Q, 0)
+    for has_cov in (True, False):
+        finite, pos, yaw, var = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
+        K.skeleton_poses(joints, has_cov, cov, np.array(ALL_VALID_MAP), L_HIP, R_HIP, finite, pos, yaw, var)
+        fin = np.isfinite(joints).all(axis=(1, 2)) & (np.isfinite(cov).all(axis=(1, 2)) | (not has_cov))
+        assert finite.tolist() == fin.tolist()
+        zj = np.where(fin[:, None, None], joints, 0.0)
+        ref_y, ref_v = yaw_of_map(L, zj, np.where(fin[:, None, None], cov, 1.0) if has_cov else None)
+        np.testing.assert_allclose(pos, 0.5 * (zj[:, L_HIP, :2] + zj[:, R_HIP, :2]), rtol=0, atol=0)
+        np.testing.assert_allclose(yaw, ref_y, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(var, ref_v, rtol=1e-10, atol=0)
+    assert var[1] == np.pi**2 and yaw[1] == 0.0
+
+
+def test_crowded_clustering_takes_the_assignment_and_equals_the_reference(monkeypatch):
+    """Objects closer than the gate: competing pairs go back to `linear_sum_assignment` (the kernel
+    merges only nodes with disjoint admissible pairs); the result still equals the reference."""
+    import central_layer.association as assoc
+
+    calls = []
+    lsa = assoc.linear_sum_assignment
+    monkeypatch.setattr(assoc, "linear_sum_assignment", lambda c: calls.append(c.shape) or lsa(c))
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        truth = rng.uniform(0, 0.6, (6, 2))
+        pos = [truth + rng.normal(0, 0.05, truth.shape) for _ in range(4)]
+        cov = [_covs(rng, 6, scale=0.1) for _ in range(4)]
+        cls = [np.zeros(6, int)] * 4
+        args = np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), np.arange(0, 25, 6)
+        got = cluster_rows(*args, gate_chi2=13.8, gate_m=0.8)
+        ref = cluster_rows_reference(*args, gate_chi2=13.8, gate_m=0.8)
+        assert np.array_equal(got.cid, ref.cid)
+        np.testing.assert_allclose(got.position, ref.position, rtol=1e-12, atol=1e-12)
+    assert calls  # the assignment was needed

@@ -339,3 +339,18 @@ def test_torso_yaw_from_a_projected_covariance_equals_the_full_one():
         torso_yaw(res.joints, valid, res.covariance, torso_cov=proj.covariance)
     with pytest.raises(ValueError, match="torso_cov"):
         torso_yaw(res.joints, valid, torso_cov=np.zeros((p, 3, 3)))
+
+
+def test_refine_poses_checked_equals_refine_poses():
+    """The unchecked entry (for the central layer's already validated arrays) gives the public
+    function's result exactly, with and without LiDAR sets and a cov_map."""
+    rng = np.random.default_rng(15)
+    for args, G in _projection_cases(rng)[:3]:
+        for kw in ({}, dict(cov_map=G)):
+            want, got = mle.refine_poses(**args, **kw), mle.refine_poses_checked(**args, **kw)
+            for name in ("joints", "valid", "cost", "iterations", "converged", "covariance"):
+                np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    _, args = _instance(rng, n_views=2, lidar=True)
+    want, got = mle.refine_poses(**args), mle.refine_poses_checked(**args)
+    np.testing.assert_array_equal(got.joints, want.joints)
+    np.testing.assert_array_equal(got.covariance, want.covariance)

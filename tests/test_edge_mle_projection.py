@@ -34,6 +34,7 @@ def test_multiview_yaw_from_the_projected_covariance_equals_the_full_one():
         full = calls[-1]
         y, v = torso_yaw(full.joints, np.ones((n, 17), bool), full.covariance)
         np.testing.assert_array_equal(mv.joints, full.joints)
-        np.testing.assert_array_equal(mv.yaw, y)
+        # the compiled `fusion_kernel.skeleton_poses` sums F = L x in its own order: equal to rounding
+        np.testing.assert_allclose(mv.yaw, y, rtol=0, atol=1e-12)
         np.testing.assert_allclose(mv.yaw_var, v, rtol=1e-10)
         assert np.all(mv.ok)

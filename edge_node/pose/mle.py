@@ -136,7 +136,8 @@ def quadratic_data(
     """Sum every view's and the LiDAR's Gaussians per person joint (the quadratic part of eq. 7):
     A_j = sum Sigma^-1, b_j = sum Sigma^-1 mu, c = sum mu^T Sigma^-1 mu (`mle_kernel.quadratic_sums`;
     invalid joints and covariances without a finite positive definite inverse are ignored).
-    LiDAR: (P, 17, ...) one set per person, or (L, 17, ...) sets with their person lidar_person (L,)."""
+    LiDAR: (P, 17, ...) one set per person, or (L, 17, ...) sets with their person lidar_person (L,).
+    Checks shapes, finiteness and indices (`_quadratic_sums` is the unchecked sum)."""
     v = np.asarray(view_mean).shape[0]
     p = int(n_persons)
     view_mean = _check("view_mean", np.asarray(view_mean, dtype=float), (v, NJ, 3))
@@ -155,11 +156,23 @@ def quadratic_data(
         lidar_mean = _check("lidar_mean", np.asarray(lidar_mean, dtype=float), (n_l, NJ, 3))
         lidar_cov = _check("lidar_cov", np.asarray(lidar_cov, dtype=float), (n_l, NJ, 3, 3))
         lidar_valid = _check("lidar_valid", np.asarray(lidar_valid, dtype=bool), (n_l, NJ))
-    else:
-        lidar_mean, lidar_cov, lidar_valid, lidar_person = _NO_LIDAR
+    return _quadratic_sums(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
+                           lidar_person)
+
+
+def _quadratic_sums(view_mean, view_cov, view_valid, view_person, p: int, lidar_mean, lidar_cov, lidar_valid,
+                    lidar_person=None) -> QuadraticData:
+    """`quadratic_data` of arrays of the right shapes, finite and in range, without checking them
+    (only converted to the kernel's dtypes, a no-op for arrays that have them); no LiDAR: all None."""
     c = np.ascontiguousarray
-    A, b, cc, observed = _kernel.quadratic_sums(c(view_mean), c(view_cov), c(view_valid), c(view_person), p,
-                                                c(lidar_mean), c(lidar_cov), c(lidar_valid), c(lidar_person))
+    if lidar_mean is None:
+        lidar_mean, lidar_cov, lidar_valid, lidar_person = _NO_LIDAR
+    elif lidar_person is None:
+        lidar_person = np.arange(p, dtype=np.int64)
+    A, b, cc, observed = _kernel.quadratic_sums(
+        c(view_mean, dtype=float), c(view_cov, dtype=float), c(view_valid, dtype=bool),
+        c(view_person, dtype=np.int64), p, c(lidar_mean, dtype=float), c(lidar_cov, dtype=float),
+        c(lidar_valid, dtype=bool), c(lidar_person, dtype=np.int64))
     return QuadraticData(A, b, cc, observed)
 
 
@@ -173,7 +186,9 @@ class _Problem:
     with m_j = A_j^-1 b_j, k = c - sum_j b_j^T m_j (no cancellation between large terms).
     """
 
-    def __init__(self, q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, unobserved_sigma: float):
+    def __init__(self, q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, unobserved_sigma: float,
+                 check: bool = True):
+        """check False: bone_lengths and bone_sigma are known finite and bone_sigma > 0 (not re-checked)."""
         p = q.A.shape[0]
         # weak prior |x_j - x0_j|^2 / s_u^2 on unobserved joints: A += wu I, b += wu x0, c += wu |x0|^2;
         # then m_j = A_j^-1 b_j (P, 17, 3), k = c - sum_j b_j^T m_j (P,)
@@ -186,9 +201,9 @@ class _Problem:
         self.A = A
         self.l = np.broadcast_to(np.asarray(bone_lengths, dtype=float), (p, NB)).copy()
         s = np.broadcast_to(np.asarray(bone_sigma, dtype=float), (p, NB))
-        if np.any(s <= 0) or not np.all(np.isfinite(s)):
+        if check and (np.any(s <= 0) or not np.all(np.isfinite(s))):
             raise ValueError("bone_sigma must be finite and > 0")
-        if not np.all(np.isfinite(self.l)):
+        if check and not np.all(np.isfinite(self.l)):
             raise ValueError("bone_lengths must be finite")
         self.w = 1.0 / s**2  # (P, B)
         self.w2 = 2.0 * self.w
@@ -341,12 +356,39 @@ def refine_poses(
         cov_map = np.ascontiguousarray(_check("cov_map", cov_map, (p, r, 3 * NJ)))
     q = quadratic_data(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
                        lidar_person)
+    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, method, cov_map, True)
+
+
+def refine_poses_checked(
+    view_mean, view_cov, view_valid, view_person, n_persons, lidar_mean, lidar_cov, lidar_valid, bone_lengths,
+    bone_sigma, init, *, max_iter: int = 50, tol: float = 1e-9, unobserved_sigma: float = 0.5,
+    lidar_person=None, cov_map=None,
+) -> PoseRefinement:
+    """`refine_poses` (compiled) for a caller whose arrays are already checked: shapes as there, every
+    float finite (e.g. decoded by the wire codec, which rejects NaN / inf), view_person and
+    lidar_person in 0..P-1, bone_sigma > 0, max_iter >= 1. Nothing is re-checked (the checks cost
+    about as much as the data sums of a 4-node instant); the arrays are only converted to the
+    kernels' dtypes (no copy when they have them)."""
+    p = int(n_persons)
+    init = np.asarray(init, dtype=float)
+    if cov_map is not None:
+        cov_map = np.ascontiguousarray(cov_map, dtype=float)
+    q = _quadratic_sums(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
+                        lidar_person)
+    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, "compiled", cov_map, False)
+
+
+def _solve(q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, max_iter: int, tol: float,
+           unobserved_sigma: float, method: str, cov_map: np.ndarray | None, check: bool) -> PoseRefinement:
+    """The solve of `refine_poses` on the data sums q of P people, init (P, 17, 3), cov_map (P, r, 51)
+    (C-contiguous) or None; check: whether to check the bone lengths and sigmas (`_Problem`)."""
+    p = init.shape[0]
     if p == 0:
         z = np.zeros(0)
         r = 3 * NJ if cov_map is None else cov_map.shape[1]
         return PoseRefinement(init.copy(), np.zeros((0, NJ), bool), z, np.zeros(0, int), np.zeros(0, bool),
                               np.zeros((0, r, r)))
-    prob = _Problem(q, bone_lengths, bone_sigma, init, unobserved_sigma)
+    prob = _Problem(q, bone_lengths, bone_sigma, init, unobserved_sigma, check)
     if method == "numpy":
         return _newton_reference(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol, cov_map)
     return _newton_compiled(prob, init, max_iter, tol, cov_map)

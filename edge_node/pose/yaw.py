@@ -57,6 +57,11 @@ def yaw_map(valid: np.ndarray) -> np.ndarray:
     return (use @ _TERM_MAPS).reshape(p, 2, 51)
 
 
+# F's map with every joint valid (2, 51): constant, for callers whose skeletons are complete
+ALL_VALID_MAP = yaw_map(np.ones((1, 17), bool))[0]
+ALL_VALID_MAP.flags.writeable = False
+
+
 def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | None = None, *,
               torso_cov: np.ndarray | None = None):
     """joints (P, 17, 3), valid (P, 17), covariance (P, 51, 51) or None -> (yaw (P,), yaw_var (P,)).
@@ -73,13 +78,21 @@ def torso_yaw(joints: np.ndarray, valid: np.ndarray, covariance: np.ndarray | No
     if torso_cov is not None and np.shape(torso_cov) != (p, 2, 2):
         raise ValueError(f"torso_cov must be ({p}, 2, 2), got {np.shape(torso_cov)}")
     L = yaw_map(valid)
+    if covariance is not None:  # Cov_F = L Cov L^T (P, 2, 2)
+        torso_cov = project_covariance(L, np.asarray(covariance, dtype=float))
+    return yaw_of_map(L, joints, torso_cov)
+
+
+def yaw_of_map(L: np.ndarray, joints: np.ndarray, torso_cov: np.ndarray | None = None):
+    """`torso_yaw` with the map L (P, 2, 51) of F = L x given (`yaw_map` of the valid joints, e.g.
+    ALL_VALID_MAP repeated), joints (P, 17, 3) float, torso_cov Cov_F (P, 2, 2) or None (unchecked)."""
+    p = joints.shape[0]
     F = np.einsum("pij,pj->pi", L, joints.reshape(p, 51))
     n2 = np.sum(F * F, axis=1)
     usable = n2 > 1e-6
     yaw = np.where(usable, np.arctan2(F[:, 1], F[:, 0]), 0.0)
-    if covariance is not None:  # Cov_F = L Cov L^T (P, 2, 2)
-        torso_cov = project_covariance(L, np.asarray(covariance, dtype=float))
     if torso_cov is not None:
+        # var = g^T Cov_F g,  g = (-F_y, F_x) / |F|^2
         g = np.stack([-F[:, 1], F[:, 0]], -1) / np.maximum(n2, 1e-12)[:, None]
         var = np.einsum("pi,pij,pj->p", g, np.asarray(torso_cov, dtype=float), g)
     else:
