@@ -248,7 +248,6 @@ class SocialMPC:
             eps_rel=o.eps_rel, max_iter=o.max_iter, adaptive_rho=o.adaptive_rho, rho=o.rho,
             adaptive_rho_interval=o.adaptive_rho_interval, check_termination=o.check_termination,
         )
-        self._z = None
         self._y = None
         self._last_qp = None
 
