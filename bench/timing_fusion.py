@@ -8,7 +8,9 @@ confirmed tracks. The input frames are synthetic but shaped like the edge
 node's: per view and joint a Gaussian elongated along the camera ray
 (0.5 m along, 0.03 m across), the node's refined skeleton 2 cm off the truth.
 Reference: the same step with the MLE replaced by the planar information
-fusion of the nodes' positions (what remains without the solver).
+fusion of the nodes' positions (what remains without the solver). The nodes'
+clocks agree here, so the tracker runs without online clock-offset estimation
+(`estimate_clock_offsets = false`; with it a step costs about 0.3 ms more).
 """
 
 from __future__ import annotations
