@@ -452,6 +452,7 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
         x[:, :] = x0[p]
         lam, nu, exact = 0.05, 2.0, False
         cost = derivatives(x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, False, D, M, g)
+        d_exact = False  # whether D, M, g (at x) hold the exact Hessian
         conv = False
         it = 0
         while it < max_iter:
@@ -485,6 +486,7 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
                 D, Dn = Dn, D
                 M, Mn = Mn, M
                 g, gn = gn, g
+                d_exact = exact
                 if gain <= tol * scale:
                     conv = True
                     break
@@ -499,8 +501,10 @@ def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr,
         out_cost[p] = cost
         out_iters[p] = it
         out_conv[p] = conv
-        # Laplace covariance (or its projection) from the exact Hessian at the solution
-        derivatives(x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, True, D, M, g)
+        # Laplace covariance (or its projection) from the exact Hessian at the solution (already in
+        # D, M if the last accepted step was evaluated with it: the same values, not recomputed)
+        if not d_exact:
+            derivatives(x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, True, D, M, g)
         out_cov[p, :, :] = 0.0
         ok = _laplace_factor(D, M, joint_at, comp_ptr, col_ptr, ent_row, upd_ptr, upd_a, upd_b, upd_t,
                              bone_ent, Ld, Lo, Dg, Mg, x, A2[p], m[p], k[p], l[p], w2[p], ia, ib, gg)
@@ -536,32 +540,55 @@ def _add_information(cov, mean, valid, A, b, c, observed):  # pragma: no cover -
     """Add the Gaussians mean (17, 3), cov (17, 3, 3) of the valid joints (17,) to one person's
     A_j += W, b_j += W mu, c += mu^T W mu, W = sym(cov)^-1 by the adjugate,
     W = adj(S) / det(S), S = (cov + cov^T) / 2; a covariance whose inverse is not finite or has
-    trace(W) <= 0 is ignored (as an invalid joint). observed_j |= (W_00 > 0)."""
-    S = np.empty((3, 3))
-    W = np.empty((3, 3))
+    trace(W) <= 0 is ignored (as an invalid joint). observed_j |= (W_00 > 0).
+
+    S is exactly symmetric, so is adj(S) (its off-diagonal cofactors are the same two products,
+    S_02 S_12 - S_01 S_22 etc., in either order): six cofactors in scalars (`adjugate3`'s
+    formulas, the same rounding), no scratch arrays."""
     for j in range(cov.shape[0]):
         if not valid[j]:
             continue
-        for r in range(3):
-            for q in range(3):
-                S[r, q] = 0.5 * (cov[j, r, q] + cov[j, q, r])
-        det = adjugate3(S, W)
-        fin = det != 0.0 and np.isfinite(det)
-        if fin:
-            for r in range(3):
-                for q in range(3):
-                    W[r, q] /= det
-                    if not np.isfinite(W[r, q]):
-                        fin = False
-        if not fin or not (W[0, 0] + W[1, 1] + W[2, 2]) > 0.0:
+        # S = (cov + cov^T) / 2 entry by entry (the diagonal too: the same rounding, also on overflow)
+        s00 = 0.5 * (cov[j, 0, 0] + cov[j, 0, 0])
+        s11 = 0.5 * (cov[j, 1, 1] + cov[j, 1, 1])
+        s22 = 0.5 * (cov[j, 2, 2] + cov[j, 2, 2])
+        s01 = 0.5 * (cov[j, 0, 1] + cov[j, 1, 0])
+        s02 = 0.5 * (cov[j, 0, 2] + cov[j, 2, 0])
+        s12 = 0.5 * (cov[j, 1, 2] + cov[j, 2, 1])
+        # adj(S), upper triangle
+        w00 = s11 * s22 - s12 * s12
+        w01 = s02 * s12 - s01 * s22
+        w02 = s01 * s12 - s02 * s11
+        w11 = s00 * s22 - s02 * s02
+        w12 = s02 * s01 - s00 * s12
+        w22 = s00 * s11 - s01 * s01
+        det = s00 * w00 + s01 * w01 + s02 * w02
+        if not (det != 0.0 and np.isfinite(det)):
             continue
-        for r in range(3):
-            wm = W[r, 0] * mean[j, 0] + W[r, 1] * mean[j, 1] + W[r, 2] * mean[j, 2]
-            b[j, r] += wm
-            c[0] += wm * mean[j, r]
-            for q in range(3):
-                A[j, r, q] += W[r, q]
-        if W[0, 0] > 0.0:
+        w00, w01, w02, w11, w12, w22 = w00 / det, w01 / det, w02 / det, w11 / det, w12 / det, w22 / det
+        if not (np.isfinite(w00) and np.isfinite(w01) and np.isfinite(w02) and np.isfinite(w11)
+                and np.isfinite(w12) and np.isfinite(w22)) or not (w00 + w11 + w22) > 0.0:
+            continue
+        m0, m1, m2 = mean[j, 0], mean[j, 1], mean[j, 2]
+        wm0 = w00 * m0 + w01 * m1 + w02 * m2
+        wm1 = w01 * m0 + w11 * m1 + w12 * m2
+        wm2 = w02 * m0 + w12 * m1 + w22 * m2
+        b[j, 0] += wm0
+        b[j, 1] += wm1
+        b[j, 2] += wm2
+        c[0] += wm0 * m0
+        c[0] += wm1 * m1
+        c[0] += wm2 * m2
+        A[j, 0, 0] += w00
+        A[j, 0, 1] += w01
+        A[j, 0, 2] += w02
+        A[j, 1, 0] += w01
+        A[j, 1, 1] += w11
+        A[j, 1, 2] += w12
+        A[j, 2, 0] += w02
+        A[j, 2, 1] += w12
+        A[j, 2, 2] += w22
+        if w00 > 0.0:
             observed[j] = True
 
 
