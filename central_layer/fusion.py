@@ -89,13 +89,6 @@ def info_fuse(p: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Cf @ np.einsum("kij,kj->i", info, p), Cf
 
 
-def circular_fuse(yaw: np.ndarray, var: np.ndarray) -> tuple[float, float]:
-    """Precision-weighted circular mean of angles yaw (K,) with variances var (K,)."""
-    w = 1.0 / var
-    m = float(np.arctan2((w * np.sin(yaw)).sum(), (w * np.cos(yaw)).sum()))
-    return float(wrap_angle(m)), float(1.0 / w.sum())
-
-
 try:  # import the edge solver with this module: its compiled kernels load at process start
     import edge_node.pose.mle as _edge_mle  # noqa: F401
 except ImportError:  # pragma: no cover - depends on the edge package being installed
