@@ -7,13 +7,20 @@ time (float seconds, same clock as the stamps). A command is accepted only if
 - it is addressed to this robot,
 - it is not stale: `now - plan_t <= max_age` and `plan_t <= now + max_skew`,
 - it has not expired: `now <= valid_until_t`,
-- its sequence number is newer than the last accepted one of that source.
+- it is not a replay: its plan stamp is newer than the last accepted plan of
+  that source (`plan_t > last_plan_t`); the same `seq` again is a duplicate.
 
-A source that restarts (the central layer was killed and started again)
-begins again at a low `seq`. Such a regression is accepted only when that
-source has been silent for at least `restart_quiet_s` and the plan is newer
-than the last accepted plan; a replayed old command is still rejected since
-its plan stamp is older (and usually stale or expired as well).
+Order is decided by the plan stamp, not by the sequence number: a `seq` is a
+counter any publisher can set, and one forged command with a huge `seq` must
+not lock the real central layer out (it did, while "newer" meant a higher
+`seq`). A source that restarts (the central layer was killed and started
+again) begins again at a low `seq`; its plans are newer, so it is obeyed at
+once (`restarted` flags the regression). A replayed command is rejected: its
+plan stamp is not newer than the last accepted one, or it is stale or expired.
+
+Who may command is not decided here: the bridge verifies each command's
+signature (`schemas.signing`) before the gate sees it; `source` is only the
+payload's claim and checked as such.
 """
 
 from __future__ import annotations
@@ -28,9 +35,9 @@ STALE = "stale"
 FUTURE = "future_stamp"
 EXPIRED = "expired"
 DUPLICATE = "duplicate_seq"
-OLD_SEQ = "old_seq"
+REPLAYED = "replayed"  # plan stamp not newer than the last accepted plan
 MALFORMED = "malformed"  # counted by the node for payloads the gate never sees
-REASONS = (UNAUTHORISED, WRONG_ROBOT, STALE, FUTURE, EXPIRED, DUPLICATE, OLD_SEQ, MALFORMED)
+REASONS = (UNAUTHORISED, WRONG_ROBOT, STALE, FUTURE, EXPIRED, DUPLICATE, REPLAYED, MALFORMED)
 
 
 @dataclass(frozen=True)
@@ -55,26 +62,24 @@ class CommandGate:
     allowed_sources: frozenset[str]
     max_age_s: float
     max_skew_s: float
-    restart_quiet_s: float
     _sources: dict[str, _SourceState] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.allowed_sources = frozenset(self.allowed_sources)
         if not self.allowed_sources:
             raise ValueError("allowed_sources must name at least one source (the central layer)")
-        for name in ("max_age_s", "max_skew_s", "restart_quiet_s"):
+        for name in ("max_age_s", "max_skew_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     @classmethod
     def from_config(cls, bridge) -> "CommandGate":
-        """From a `BridgeConfig`; a restarted source must have been quiet for the watchdog timeout."""
+        """From a `BridgeConfig`."""
         return cls(
             robot_id=bridge.robot_id,
             allowed_sources=frozenset(bridge.allowed_sources),
             max_age_s=bridge.max_command_age_s,
             max_skew_s=bridge.max_clock_skew_s,
-            restart_quiet_s=bridge.watchdog_timeout_s,
         )
 
     def check(
@@ -103,10 +108,8 @@ class CommandGate:
         if state is not None:
             if seq == state.last_seq:
                 return GateDecision(False, DUPLICATE)
-            if seq < state.last_seq:
-                quiet = now - state.last_accept_t >= self.restart_quiet_s
-                if not (quiet and plan_t > state.last_plan_t):
-                    return GateDecision(False, OLD_SEQ)
-                restarted = True
+            if not plan_t > state.last_plan_t:
+                return GateDecision(False, REPLAYED)
+            restarted = seq < state.last_seq
         self._sources[source] = _SourceState(int(seq), float(plan_t), float(now))
         return GateDecision(True, ACCEPTED, restarted)

@@ -11,6 +11,11 @@ actuator driver:
 - Commands are received in Zenoh's thread, stamped with their arrival time and
   queued; the control loop (bridge.control_rate_hz, 50 Hz) gates them, steps
   the controller and sends the setpoint to the driver.
+- Origin: with `bridge.command_public_key` set, a command whose Ed25519
+  signature (Zenoh attachment, `schemas.signing`) is missing or not the
+  central layer's is dropped before it is decoded, counted as `unsigned` /
+  `bad_signature`; `header.source` is only the payload's claim. Unset: a
+  warning at start and Health detail `command_auth: none`.
 - Malformed payloads are rejected by the typed subscriber (counted by reason),
   commands from sources not in `bridge.allowed_sources` count as
   `unauthorised_source` (dropped before the bounded inbox, so a flood of them
@@ -98,6 +103,11 @@ class BridgeNode:
         self._shutting_down = False
         self._bus = Bus(site.zenoh, site=site.site, process="bridge", source=self.robot_id)
         self._keys = keys
+        self.verifier = None
+        if bridge.command_public_key is not None:
+            from schemas.signing import Verifier
+
+            self.verifier = Verifier.from_file(bridge.command_public_key)  # KeyFileError: a one-line message
 
     # -- bus callbacks (Zenoh thread) ------------------------------------------------
     def _on_command(self, msg) -> None:
@@ -202,8 +212,10 @@ class BridgeNode:
     def rejected(self) -> dict[str, int]:
         with self._inbox_lock:
             total = collections.Counter(self.gate_rejected)
+        from schemas.signing import REASONS as ORIGIN_REASONS
+
         for reason, n in self._bus.rejected().items():
-            total[f"{MALFORMED}:{reason}"] += n
+            total[reason if reason in ORIGIN_REASONS else f"{MALFORMED}:{reason}"] += n
         return dict(total)
 
     def stats(self) -> dict:
@@ -235,6 +247,7 @@ class BridgeNode:
                 "latency_ms_p99": f"{stats['latency_ms_p99']:.1f}",
                 "latency_n": str(stats["latency_n"]),
                 "driver": self.cfg.driver,
+                "command_auth": "none" if self.verifier is None else "ed25519",
             },
         )
 
@@ -244,7 +257,12 @@ class BridgeNode:
 
         keys, site = self._keys, self.site.site
         with self._bus as bus:
-            bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command)
+            bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command,
+                           verifier=self.verifier)
+            if self.verifier is None:
+                log.warning("bridge.command_public_key is not set: commands are NOT authenticated; any session "
+                            "that can publish on %s can command the bed (within the limits)",
+                            keys.command(site, self.robot_id))
             state_pub = bus.publisher(keys.robot_state(site, self.robot_id), RobotState)
             health_pub = bus.publisher(keys.health(site, "bridge", self.robot_id), Health)
             period = 1.0 / self.cfg.control_rate_hz
@@ -351,7 +369,14 @@ def main(argv: list[str] | None = None) -> int:
     except DriverError as exc:
         print(f"sapcope bridge: {exc}", file=sys.stderr)
         return 1
-    node = BridgeNode(site, bridge, driver, stats_json=args.stats_json)
+    from schemas.signing import KeyFileError
+
+    try:
+        node = BridgeNode(site, bridge, driver, stats_json=args.stats_json)
+    except KeyFileError as exc:
+        driver.close()
+        print(f"sapcope bridge: bridge.command_public_key: {exc}", file=sys.stderr)
+        return 2
     node.stop_event = stop_event()  # SIGTERM / SIGINT: controlled stop
     signal.signal(signal.SIGUSR1, lambda *_: node.request_estop(True))
     signal.signal(signal.SIGUSR2, lambda *_: node.request_estop(False))

@@ -9,7 +9,9 @@ One Zenoh session (`schemas.bus.Bus`, process "central", source "cl"):
 - runs the planner (`central_layer.planning.planner.Planner.step`) at
   `[central] planner_rate_hz` once a fresh robot state has been received and
   publishes `PlanCommand` (header.capture_ns = capture stamp of the oldest
-  perception data the plan used);
+  perception data the plan used), signed with `central.command_key` when
+  set (Ed25519 in the Zenoh attachment, `schemas.signing`: the bridges obey
+  only what the key holder signed);
 - watches liveliness: nodes coming and going change coverage, never the
   process; an exception in one loop iteration is logged and counted, the loop
   goes on; SIGTERM / SIGINT stop it cleanly.
@@ -49,6 +51,11 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from sapcope.warmup import warm_central
 
     stop = stop or threading.Event()
+    signer = None
+    if site.central.command_key is not None:
+        from schemas.signing import Signer
+
+        signer = Signer.from_file(site.central.command_key)  # KeyFileError (a ValueError): one line in main()
     warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
     loop = PerceptionLoop(site, mode)
     central = site.central
@@ -66,7 +73,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
         det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
         state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState)
         tracks_pub = bus.publisher(keys.tracks(site.site), Tracks)
-        cmd_pub = bus.publisher(keys.command(site.site, robot_id), PlanCommand)
+        cmd_pub = bus.publisher(keys.command(site.site, robot_id), PlanCommand, signer=signer)
         bus.watch_alive(on_change=loop.on_alive)
         health = HealthReporter(bus, period_s=1.0)
         next_pub = time.time_ns()
@@ -84,9 +91,9 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             try:
                 for msg in det_sub.drain():
                     loop.on_detections(msg, time.time_ns() / NS)
-                latest = state_sub.latest()
-                if latest is not None and (state is None or latest.header.seq != state.header.seq):
-                    state, state_rx_ns = latest, now
+                for latest in state_sub.drain():  # each one screened: a forged state among them is not believed
+                    if loop.on_robot_state(latest, now / NS):
+                        state, state_rx_ns = latest, now
                 if now >= next_pub:
                     next_pub = max(next_pub + pub_period, now)
                     ts = loop.tick(now / NS)
@@ -122,7 +129,8 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                         ))
                 cov = loop.coverage(now / NS)
                 status = "ok" if all(v == "ok" for v in cov.values()) else "degraded"
-                health.tick(status=status, counters=loop.health_counters(), detail=loop.health_detail(now / NS))
+                health.tick(status=status, counters=loop.health_counters(), detail=loop.health_detail(now / NS),
+                            rejected=dict(loop.rejected))
             except Exception:  # degrade, never die: one bad iteration is logged and counted
                 errors += 1
                 loop.counters["tick_errors"] = errors
@@ -160,4 +168,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"sapcope central: {exc}")
         return 2
-    return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)
+    from schemas.signing import KeyFileError
+
+    try:
+        return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)
+    except KeyFileError as exc:
+        print(f"sapcope central: central.command_key: {exc}")
+        return 2

@@ -8,6 +8,13 @@ at each publish tick. It holds no Zenoh objects: `central_layer.node` moves
 messages in and out, so everything here can be driven by tests with a fake
 clock.
 
+Every NodeDetections and RobotState passes the plausibility screens of
+`central_layer.plausibility` first (unknown node, capture stamp ahead of the
+clock-offset bound or older than the tracker's history, people outside the
+map or faster than a person walks, a robot state that jumps): a message that
+fails is dropped, counted by reason in `rejected` (the Health message's
+`rejected` map) and logged at most once per `plausibility.log_every_s`.
+
 Nodes coming and going degrade coverage, never the process: a node whose
 liveliness token disappears or that stays silent for `node_timeout_s` is
 reported as gone (`coverage()`); its tracks coast and expire as usual; a
@@ -16,7 +23,9 @@ node that comes back is used again at once.
 
 from __future__ import annotations
 
+import collections
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -24,6 +33,8 @@ import numpy as np
 
 from central_layer.baseline import BaselineFuser
 from central_layer.frames import NodeFrame
+from central_layer.planning.geometry import HallwayGeometry
+from central_layer.plausibility import DetectionScreen, RobotStateScreen
 from central_layer.tracker import Tracker, TrackSet, fusion_params
 
 log = logging.getLogger(__name__)
@@ -63,11 +74,30 @@ class PerceptionLoop:
             raise ValueError(f"central.mode must be 'delay_aware' or 'baseline', got {self.mode!r}")
         self.nodes: dict[str, NodeStatus] = {n.id: NodeStatus() for n in site.nodes}
         self.counters: dict[str, int] = {"detections": 0, "bad_frames": 0, "ticks": 0, "tick_errors": 0}
+        hallway = HallwayGeometry.from_config(site.hallway)
+        self.screen = DetectionScreen(self.nodes, hallway, site.plausibility, site.tracker)
+        self.robot_screen = RobotStateScreen(hallway, site.plausibility, site.tracker, site.robot.v_max)
+        self.rejected: collections.Counter[str] = collections.Counter()  # "detections/<reason>", "robot_state/<reason>"
+        from schemas.bus import RateLimitedLog
+
+        self._reject_log = RateLimitedLog("central plausibility", site.plausibility.log_every_s)
+
+    def _reject(self, what: str, reason: str, detail: str, now_s: float) -> None:  # now_s: CL clock (unused)
+        self.rejected[f"{what}/{reason}"] += 1
+        self._reject_log.event(f"{what}/{reason}", f"{what} {reason}: {detail}", time.monotonic())
 
     # ---------------------------------------------------------------- input
     def on_detections(self, msg, arrival_s: float) -> bool:
         """Feed one decoded NodeDetections received at `arrival_s` (CL clock, s). False if it was unusable."""
-        st = self.nodes.setdefault(str(msg.node_id), NodeStatus())
+        node = str(msg.node_id)
+        stamp_s = float(msg.header.capture_ns) / NS
+        points = (msg.joints[msg.joints_valid], msg.view_mean[msg.view_valid], msg.lidar_mean[msg.lidar_valid])
+        reason = self.screen.check(node, stamp_s, float(arrival_s), pose=msg.pose, robot_pose=msg.robot_pose,
+                                   points=points)
+        if reason is not None:
+            self._reject("detections", reason, f"node {node!r} stamp {stamp_s - float(arrival_s):+.3f} s", arrival_s)
+            return False
+        st = self.nodes.setdefault(node, NodeStatus())
         try:
             frame = NodeFrame.from_message(msg, arrival_s)
         except (ValueError, IndexError, TypeError) as exc:  # shapes the codec accepted but the CL cannot use
@@ -89,10 +119,23 @@ class PerceptionLoop:
         process, _, source = name.partition("/")
         if process != "edge" or not source:
             return
+        if source not in self.screen.node_ids:  # a node the site does not have: not part of the coverage
+            if alive:
+                self._reject("alive", "unknown_node", f"liveliness token of {name!r}", 0.0)
+            return
         st = self.nodes.setdefault(source, NodeStatus())
         if st.alive != alive:
             log.info("node %s %s", source, "came" if alive else "went")
         st.alive = alive
+
+    def on_robot_state(self, msg, arrival_s: float) -> bool:
+        """True if the RobotState received at `arrival_s` (CL clock, s) is believed (screened, see module doc)."""
+        reason = self.robot_screen.check(np.asarray(msg.pose, float), float(msg.stamp_ns) / NS, float(arrival_s))
+        if reason is not None:
+            self._reject("robot_state", reason, f"pose {np.round(np.asarray(msg.pose[:2], float), 2).tolist()}",
+                         arrival_s)
+            return False
+        return True
 
     # --------------------------------------------------------------- output
     def coverage(self, t_now: float) -> dict[str, str]:

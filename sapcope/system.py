@@ -5,6 +5,9 @@ latency tests drive: a Zenoh router, the bed bridge, one edge node per ISN of
 the site (optionally each behind a userspace TCP delay proxy), the central
 layer and the simulated world, all over loopback, plus an observer session
 that records the world's truth, every process's health and the bed's state.
+Unless the site names its own command keys (or ``sign_commands=False``), a
+fresh Ed25519 key pair is made in ``run_dir/keys``: the central layer signs
+its commands with the private key, the bridge obeys only those.
 
     with LocalSystem(site_path, scenario="6p", run_dir=out) as system:
         system.start()                # everything alive (liveliness), world running
@@ -83,14 +86,22 @@ class LocalSystem:
 
     def __init__(self, site_path: str | Path, *, scenario: str | None = None, run_dir: str | Path,
                  delay_ms: float = 0.0, jitter_ms: float = 0.0, overrides: tuple[str, ...] | list[str] = (),
-                 extra_args: dict[str, list[str]] | None = None) -> None:
+                 extra_args: dict[str, list[str]] | None = None, sign_commands: bool = True) -> None:
         self.site_path = Path(site_path).resolve()
         self.site: SiteConfig = load_site(self.site_path, list(overrides))
         self.scenario = scenario or self.site.sim.scenario
         self.run_dir = Path(run_dir)
         self.delay_ms, self.jitter_ms = delay_ms, jitter_ms
         self.overrides = list(overrides)
-        self.extra_args = extra_args or {}
+        self.extra_args = dict(extra_args or {})
+        if sign_commands and self.site.central.command_key is None and self.site.bridge.command_public_key is None:
+            from schemas.signing import generate_keypair
+
+            private, public = generate_keypair(self.run_dir / "keys")
+            self.extra_args["central"] = ["--set", f'central.command_key="{private.resolve()}"',
+                                          *self.extra_args.get("central", [])]
+            self.extra_args["bridge"] = ["--set", f'bridge.command_public_key="{public.resolve()}"',
+                                         *self.extra_args.get("bridge", [])]
         self.router_port = free_port()
         self.router_endpoint = f"tcp/127.0.0.1:{self.router_port}"
         self.launcher = Launcher(self.run_dir / "logs")

@@ -24,6 +24,11 @@ evict a valid message, which a ring of raw samples would. A payload that fails
 is counted by reason in ``rejected`` and logged (first of each reason at once,
 then at most one summary per ``log_every_s``); the subscriber keeps running.
 
+Origin: a publisher made with ``signer`` (``schemas.signing.Signer``) puts
+an Ed25519 signature of (key, payload) in the sample's attachment; a
+subscriber made with ``verifier`` drops every sample whose signature is
+missing (``unsigned``) or wrong (``bad_signature``) before decoding it.
+
 Zenoh sessions must not cross a fork: open the Bus in the process that uses
 it (start workers with ``spawn`` or as programs). A bus used in a forked
 child raises instead of silently delivering nothing.
@@ -85,7 +90,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     return conf
 
 
-class _RateLimitedLog:
+class RateLimitedLog:
     """Logs the first event of each reason at once, then one summary per period."""
 
     def __init__(self, what: str, period_s: float) -> None:
@@ -110,11 +115,13 @@ class _RateLimitedLog:
 class TypedPublisher(Generic[M]):
     """Publishes messages of one type on one key, stamping their headers."""
 
-    def __init__(self, bus: "Bus", key: str, message_type: type[M]) -> None:
+    def __init__(self, bus: "Bus", key: str, message_type: type[M], *, signer: Any = None) -> None:
         self.key = key
         self.message_type = message_type
         self._bus = bus
         self._publisher = bus.session.declare_publisher(key, **_PUBLISHER_QOS[message_type.QOS])
+        self._signer = signer
+        self._signed_key = str(self._publisher.key_expr)
         self._seq = 0
         self._lock = threading.Lock()
         self.sent = 0
@@ -128,7 +135,10 @@ class TypedPublisher(Generic[M]):
             self._seq += 1
             seq = self._seq
         payload = encode(message, source=self._bus.source, seq=seq, send_ns=self._bus.clock())
-        self._publisher.put(payload)
+        if self._signer is None:
+            self._publisher.put(payload)
+        else:
+            self._publisher.put(payload, attachment=self._signer.sign(self._signed_key, payload))
         self.sent += 1
         return seq
 
@@ -154,6 +164,7 @@ class TypedSubscriber(Generic[M]):
         callback: Callable[[M], None] | None = None,
         max_bytes: int = MAX_PAYLOAD_BYTES,
         log_every_s: float = 5.0,
+        verifier: Any = None,
     ) -> None:
         self.key = key
         self.message_type = message_type
@@ -165,14 +176,24 @@ class TypedSubscriber(Generic[M]):
         self.dropped = 0
         self.rejected: collections.Counter[str] = collections.Counter()
         self._callback = callback
+        self._verifier = verifier
         self._queue: collections.deque[M] = collections.deque()
         self._cond = threading.Condition()
-        self._log = _RateLimitedLog(f"{bus.process}/{bus.source} <- {key}", log_every_s)
+        self._log = RateLimitedLog(f"{bus.process}/{bus.source} <- {key}", log_every_s)
         self._subscriber = bus.session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            message = decode(sample.payload.to_bytes(), self.message_type, max_bytes=self.max_bytes)
+            payload = sample.payload.to_bytes()
+            if self._verifier is not None:
+                attachment = sample.attachment
+                reason = self._verifier.check(
+                    str(sample.key_expr), payload, None if attachment is None else attachment.to_bytes()
+                )
+                if reason is not None:
+                    self._reject(reason, f"{reason} sample on {sample.key_expr} ({len(payload)} bytes)")
+                    return
+            message = decode(payload, self.message_type, max_bytes=self.max_bytes)
         except DecodeError as exc:
             self._reject(exc.reason, str(exc))
             return
@@ -320,8 +341,8 @@ class Bus:
                 "open the Bus in the process that uses it (use the spawn start method)"
             )
 
-    def publisher(self, key: str, message_type: type[M]) -> TypedPublisher[M]:
-        publisher = TypedPublisher(self, key, message_type)
+    def publisher(self, key: str, message_type: type[M], **options: Any) -> TypedPublisher[M]:
+        publisher = TypedPublisher(self, key, message_type, **options)
         self.publishers.append(publisher)
         return publisher
 
@@ -369,14 +390,17 @@ class HealthReporter:
         self._publisher = bus.publisher(keys.health(bus.site, bus.process, bus.source), Health)
 
     def tick(self, *, status: str = "ok", counters: dict[str, int] | None = None,
-             detail: dict[str, str] | None = None, force: bool = False) -> bool:
-        """Publish if the period has passed (or ``force``); True if it did."""
+             detail: dict[str, str] | None = None, force: bool = False,
+             rejected: dict[str, int] | None = None) -> bool:
+        """Publish if the period has passed (or ``force``); True if it did. ``rejected``: the process's
+        own rejection counts (e.g. plausibility), reported beside the subscribers' decode rejections."""
         now = self._bus.clock()
         if not force and now < self._next_ns:
             return False
         self._next_ns = now + self._period_ns
         self._publisher.put(self._health(
             process=self._bus.process, status=status, counters=dict(counters or {}),
-            rejected=self._bus.rejected(), detail=dict(detail or {}),
+            rejected={**self._bus.rejected(), **{k: int(v) for k, v in (rejected or {}).items()}},
+            detail=dict(detail or {}),
         ))
         return True

@@ -18,6 +18,14 @@ Scenario clock. The people start walking when the bed first reports mode
 not change the scenario. Until then the clock is frozen (people whose start
 time is 0 stand at their starts).
 
+The bed's pose is the bridge plant's, as reported in `RobotState`, but each
+state passes `central_layer.plausibility.RobotStateScreen` first: a state that
+jumps farther than the bed can drive in the time that passed, lies off the
+map or is stamped ahead of the clock bound is not believed (counted in the
+Health's `rejected` as `robot_state/<reason>`), so a forged state "at the
+goal" on the bus can not end the scenario: "goal reached" is decided on the
+pose the world tracked continuously from the bed's start.
+
 The scenario ends when the bed is within `mpc.goal_tolerance_m` of its last
 goal, or has stood still for a second within twice that (exit code 0), or at `--timeout` (default `sim.timeout_s`; exit code 3).
 Either way the final truth carries `done=True` (published for half a second),
@@ -149,6 +157,15 @@ class WorldNode:
         self.robot_u = np.zeros(4)
         self.goal = np.asarray(self.scenario.goals[-1], dtype=float)
         self.tolerance = site.mpc.goal_tolerance_m
+        from central_layer.planning.geometry import HallwayGeometry
+        from central_layer.plausibility import RobotStateScreen
+
+        self.robot_screen = RobotStateScreen(HallwayGeometry.from_config(site.hallway), site.plausibility,
+                                             site.tracker, site.robot.v_max)
+        self.rejected: dict[str, int] = {}
+        from schemas.bus import RateLimitedLog
+
+        self._reject_log = RateLimitedLog("sim world", site.plausibility.log_every_s)
         self.timeout_s = timeout_s
         self.start_timeout_s = start_timeout_s
         self.wait_for_robot = wait_for_robot
@@ -179,6 +196,17 @@ class WorldNode:
             robot_size=self.robot_size.copy(),
             done=done,
         )
+
+    def _screen_state(self, state) -> bool:
+        """True if the RobotState is believed (see module docstring); counted by reason if not."""
+        reason = self.robot_screen.check(np.asarray(state.pose, float), state.stamp_ns * 1e-9, time.time_ns() * 1e-9)
+        if reason is None:
+            return True
+        key = f"robot_state/{reason}"
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        self._reject_log.event(key, f"robot state {reason}: pose {np.round(np.asarray(state.pose), 2).tolist()}",
+                               time.monotonic())
+        return False
 
     def _apply_state(self, state) -> bool:
         """Take the latest RobotState; True if the bed reports running."""
@@ -211,7 +239,8 @@ class WorldNode:
             result = None
             while not self.stop_event.is_set():
                 now = time.monotonic()
-                state = state_sub.latest()
+                believed = [s for s in state_sub.drain() if self._screen_state(s)]
+                state = believed[-1] if believed else None
                 if state is not None and self._apply_state(state) and started_at is None:
                     started_at, self.started_ns = now, time.time_ns()
                     log.info("bed is running: scenario clock starts")
@@ -261,7 +290,7 @@ class WorldNode:
         return health_type(
             process="sim",
             counters={"people_present": int(self.model.peds.active.sum()), "robot_states": self.states_seen},
-            rejected=bus.rejected(),
+            rejected={**bus.rejected(), **self.rejected},
             detail={
                 "scenario": self.scenario.name,
                 "seed": str(self.scenario.seed),

@@ -64,28 +64,40 @@ def test_gate_rejects(kw, reason):
     assert not d.accepted and d.reason == reason
 
 
-def test_gate_rejects_duplicate_and_old_sequence_numbers():
+def test_gate_rejects_duplicate_and_replayed_commands():
     gate = make_gate()
     assert check(gate, seq=5, now=100.0).accepted
     assert check(gate, seq=5, now=100.01).reason == cg.DUPLICATE
-    assert check(gate, seq=4, now=100.02).reason == cg.OLD_SEQ
+    # a lower seq with a plan no newer than the last accepted one: a replay
+    assert check(gate, seq=4, now=100.02, plan_t=100.0 - 0.05).reason == cg.REPLAYED
+    # a higher seq does not make an old plan new
+    assert check(gate, seq=9, now=100.02, plan_t=100.0 - 0.06).reason == cg.REPLAYED
     assert check(gate, seq=6, now=100.03).accepted
 
 
-def test_gate_accepts_restarted_source_after_quiet_period_only():
+def test_gate_accepts_restarted_source_at_once():
     gate = make_gate()
     assert check(gate, seq=500, now=100.0).accepted
-    # the CL restarts (seq from 0) but was not quiet long enough: replay-like, rejected
-    assert check(gate, seq=1, now=100.1).reason == cg.OLD_SEQ
-    d = check(gate, seq=1, now=100.0 + CFG.watchdog_timeout_s + 0.5)
+    d = check(gate, seq=1, now=100.1)  # the CL restarted (seq from 1): its plans are newer
     assert d.accepted and d.restarted
 
 
-def test_gate_rejects_replayed_older_plan_even_after_quiet_period():
-    gate = cg.CommandGate("bed1", frozenset({"cl"}), max_age_s=10.0, max_skew_s=0.1, restart_quiet_s=0.3)
+def test_forged_high_seq_does_not_lock_the_real_source_out():
+    """One accepted command with a huge seq (a forgery that got through, or a
+    bug) leaves the real central layer's next plans accepted, every one."""
+    gate = make_gate()
+    assert check(gate, seq=1, now=100.0).accepted
+    assert check(gate, seq=2**62, now=100.05).accepted
+    for k in range(20):
+        now = 100.1 + 0.1 * k
+        assert check(gate, seq=2 + k, now=now).accepted
+
+
+def test_gate_rejects_replayed_older_plan():
+    gate = cg.CommandGate("bed1", frozenset({"cl"}), max_age_s=10.0, max_skew_s=0.1)
     assert check(gate, seq=50, now=100.0, plan_t=99.9, valid_until_t=200.0).accepted
     replay = check(gate, seq=3, now=101.0, plan_t=99.5, valid_until_t=200.0)
-    assert replay.reason == cg.OLD_SEQ
+    assert replay.reason == cg.REPLAYED
 
 
 def test_gate_rejects_unauthorised_before_touching_sequence_state():

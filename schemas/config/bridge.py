@@ -12,6 +12,7 @@ read as m/s^2 and rad/s).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -31,6 +32,12 @@ class BridgeConfig(Section):
         min_length=1,
         description="Header source ids whose PlanCommands are obeyed: the central layer's "
         "Bus source (`sapcope central` publishes as process 'central', source 'cl').",
+    )
+    command_public_key: Path | None = Field(
+        None,
+        description="Ed25519 public key (PEM) of the central layer: only commands signed with its private key "
+        "(central.command_key) are obeyed. Unset: commands are not authenticated (a warning at start; any "
+        "session that can publish on the command key can command the bed within the limits).",
     )
     watchdog_timeout_s: float = Field(
         0.3, gt=0, le=5.0, description="No valid command for this long: ramp to a stop."

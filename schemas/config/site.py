@@ -17,6 +17,7 @@ from schemas import keys
 from schemas.config.base import Section
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
+from schemas.config.plausibility import PlausibilityConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.sensors import NodeConfig
 from schemas.config.sim import SimConfig
@@ -43,6 +44,7 @@ class SiteConfig(Section):
     central: CentralConfig = CentralConfig()
     bridge: BridgeConfig = BridgeConfig()
     sim: SimConfig = SimConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
 
     @model_validator(mode="after")
     def _names(self) -> "SiteConfig":
@@ -109,7 +111,7 @@ def site_from_dict(data: dict[str, Any], *, origin: str = "<dict>") -> SiteConfi
 def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> SiteConfig:
     """Load and validate a site TOML file, then apply ``section.key=value`` overrides.
 
-    Relative file paths in the config (``zenoh.config_file``, model paths)
+    Relative file paths in the config (``zenoh.config_file``, the command keys, model paths)
     are taken relative to the TOML file's folder.
     """
     path = Path(path)
@@ -125,7 +127,8 @@ def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     for override in overrides:
         _set_dotted(data, *parse_override(override))
-    config_file = data.get("zenoh", {}).get("config_file")
-    if isinstance(config_file, str) and not Path(config_file).is_absolute():
-        data["zenoh"]["config_file"] = str((path.parent / config_file).resolve())
+    for section, key in (("zenoh", "config_file"), ("bridge", "command_public_key"), ("central", "command_key")):
+        value = data.get(section, {}).get(key)
+        if isinstance(value, str) and not Path(value).is_absolute():
+            data[section][key] = str((path.parent / value).resolve())
     return site_from_dict(data, origin=str(path))

@@ -12,6 +12,7 @@ All times in seconds, distances in metres, angles in radians.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -165,6 +166,11 @@ class CentralConfig(Section):
     )
     robot_state_timeout_s: float = Field(
         0.5, gt=0, description="No RobotState for this long: the planner is not stepped."
+    )
+    command_key: Path | None = Field(
+        None,
+        description="Ed25519 private key (PEM, readable by the central layer only) that signs every PlanCommand "
+        "(the bridges hold the public key, bridge.command_public_key). Unset: commands go unsigned.",
     )
     command_valid_s: float = Field(
         0.5, gt=0, le=5.0, description="PlanCommand.valid_until = plan time + this (the bridge stops after it)."
