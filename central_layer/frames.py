@@ -57,6 +57,29 @@ class NodeFrame:
     def n_persons(self) -> int:
         return int(self.pose.shape[0])
 
+    def select_people(self, keep: np.ndarray) -> "NodeFrame":
+        """The frame with only the persons where ``keep (P,)`` is True; their views follow them
+        (``view_person`` re-indexed), views of persons not kept (or of no person) are dropped."""
+        from dataclasses import replace
+
+        keep = np.asarray(keep, bool)
+        new_index = np.cumsum(keep) - 1
+        vp = np.asarray(self.view_person, np.int64)
+        vmask = np.zeros(vp.shape[0], bool)
+        inside = (vp >= 0) & (vp < keep.shape[0])
+        vmask[inside] = keep[vp[inside]]
+
+        def rows(a):
+            return None if a is None else a[keep]
+
+        return replace(
+            self, pose=self.pose[keep], pose_cov=self.pose_cov[keep], score=self.score[keep],
+            view_person=new_index[vp[vmask]], view_mean=self.view_mean[vmask], view_cov=self.view_cov[vmask],
+            view_valid=self.view_valid[vmask], lidar_mean=rows(self.lidar_mean), lidar_cov=rows(self.lidar_cov),
+            lidar_valid=rows(self.lidar_valid), joints=rows(self.joints), joints_valid=rows(self.joints_valid),
+            stature=rows(self.stature),
+        )
+
     @property
     def has_views(self) -> bool:
         return self.joints is not None and self.view_mean.shape[0] > 0

@@ -146,7 +146,7 @@ def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:
     at most 20 ms of the kinematic model (delay compensation of the robot's
     own state, as the tracker does for the people). ``(3,)``."""
     age_s = min(max((now_ns - state.stamp_ns) / NS, 0.0), 0.5)
-    pose = np.asarray(state.pose, float)
+    pose = np.array(state.pose, dtype=float)  # a writable copy: the message arrays are read-only (numba kernels)
     steps = int(np.ceil(age_s / 0.02))
     for _ in range(steps):
         pose = kinematics.step(pose, np.asarray(state.commanded, float), robot.l_f, robot.l_r, age_s / steps)

@@ -92,14 +92,19 @@ class PerceptionLoop:
         node = str(msg.node_id)
         stamp_s = float(msg.header.capture_ns) / NS
         points = (msg.joints[msg.joints_valid], msg.view_mean[msg.view_valid], msg.lidar_mean[msg.lidar_valid])
-        reason = self.screen.check(node, stamp_s, float(arrival_s), pose=msg.pose, robot_pose=msg.robot_pose,
-                                   points=points)
-        if reason is not None:
-            self._reject("detections", reason, f"node {node!r} stamp {stamp_s - float(arrival_s):+.3f} s", arrival_s)
+        verdict = self.screen.check(node, stamp_s, float(arrival_s), pose=msg.pose, robot_pose=msg.robot_pose,
+                                    points=points)
+        if verdict.reason is not None:
+            self._reject("detections", verdict.reason, f"node {node!r} stamp {stamp_s - float(arrival_s):+.3f} s "
+                         f"{self.screen.detail}", arrival_s)
             return False
+        for reason, n in verdict.dropped.items():  # single implausible people: not a rejected message
+            self.counters[f"people_dropped_{reason}"] = self.counters.get(f"people_dropped_{reason}", 0) + n
         st = self.nodes.setdefault(node, NodeStatus())
         try:
             frame = NodeFrame.from_message(msg, arrival_s)
+            if not verdict.keep.all():
+                frame = frame.select_people(verdict.keep)
         except (ValueError, IndexError, TypeError) as exc:  # shapes the codec accepted but the CL cannot use
             st.bad += 1
             self.counters["bad_frames"] += 1

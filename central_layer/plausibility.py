@@ -14,12 +14,21 @@ tracker corrects (`tracker.clock_max_offset_s`), `h` its history
   `o_max + 0.2 s`): no clock offset the tracker accepts explains it;
 - ``too_old``: `s < t - h - o_max` (epoch zero included): even the most
   favourable offset leaves it older than anything the tracker can re-filter;
-- ``outside_map``: a person (pose or any valid joint / Gaussian mean) or a
-  robot farther than `map_margin_m` outside the hallway's rectangles;
+- ``outside_map``: any position (person, valid joint or Gaussian mean, robot)
+  farther than `map_reject_m` outside the hallway's rectangles: no camera of
+  the site looks there (people at 1e9 m).
+
+Inside a believed message single persons are dropped (`Verdict.keep`), the
+rest of the frame is used, and the drops are counted by reason:
+
+- ``outside_map``: the person farther than `map_margin_m` outside the hallway
+  (real nodes report such people: false detections behind a wall, reflections);
 - ``too_fast``: a person whose nearest person of the same node's previous
   frame (dt = s - s_prev in (0, 2] s) lies within `same_person_m` but farther
   than `v_person_max dt + position_noise_m`: nobody walks that fast
-  (a person farther than `same_person_m` from everyone is somebody new).
+  (a person farther than `same_person_m` from everyone is somebody new). The
+  reference for the next frame holds every on-map person of this one, so a
+  person who appears next to where somebody else stood costs one frame.
 
 `RobotStateScreen` (central layer and world, every RobotState), with
 `(p, s)` the last believed position and stamp, `a` its arrival:
@@ -38,6 +47,8 @@ tracker corrects (`tracker.clock_max_offset_s`), `h` its history
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 UNKNOWN_NODE = "unknown_node"
@@ -53,6 +64,15 @@ _AHEAD_JITTER_S = 0.2
 _SPEED_CHECK_MAX_DT_S = 2.0
 _CENTRE_SPEED_FACTOR = 1.2
 _ARRIVAL_SLACK_S = 0.1
+
+
+class Verdict(NamedTuple):
+    """`reason`: None if the message is believed, else why not. `keep (P,)`: the persons to use;
+    `dropped`: reason -> persons dropped."""
+
+    reason: str | None
+    keep: np.ndarray
+    dropped: dict[str, int]
 
 
 def stamp_ahead_s(plausibility, tracker) -> float:
@@ -73,40 +93,59 @@ class DetectionScreen:
         self.ahead_s = stamp_ahead_s(plausibility, tracker)
         self.oldest_s = min(tracker.history_s, tracker.max_latency_s) + tracker.clock_max_offset_s
         self._last: dict[str, tuple[float, np.ndarray]] = {}  # node -> (stamp s, person xy (P, 2))
+        self.detail = ""  # what the last rejection was about (for the log)
 
-    def _outside(self, xy: np.ndarray) -> bool:
-        """Any point of `xy (N, 2)` farther than map_margin_m outside the hallway."""
-        return bool(xy.size) and not bool(np.all(self.hallway.inside(xy, -self.cfg.map_margin_m)))
+    def _outside(self, xy: np.ndarray, what: str) -> bool:
+        """Any point of `xy (N, 2)` farther than map_reject_m outside the hallway."""
+        if not xy.size:
+            return False
+        ok = self.hallway.inside(xy, -self.cfg.map_reject_m)
+        if bool(np.all(ok)):
+            return False
+        self.detail = f"{what} at {np.round(xy[~ok][0], 2).tolist()}"
+        return True
 
     def check(self, node_id: str, stamp_s: float, now_s: float, *, pose: np.ndarray, robot_pose: np.ndarray,
-              points: tuple[np.ndarray, ...] = ()) -> str | None:
+              points: tuple[np.ndarray, ...] = ()) -> Verdict:
         """`pose (P, 3)` people [x, y, yaw], `robot_pose (R, 3)`, `points` further `(N, 3)` positions
-        (valid joints, Gaussian means) that must lie on the map. None if believed (and remembered)."""
-        if node_id not in self.node_ids:
-            return UNKNOWN_NODE
-        if stamp_s > now_s + self.ahead_s:
-            return FUTURE_STAMP
-        if stamp_s < now_s - self.oldest_s:
-            return TOO_OLD
+        (valid joints, Gaussian means) that must lie near the map. A believed frame is remembered."""
         people = np.asarray(pose, dtype=float).reshape(-1, 3)[:, :2]
+        none = np.zeros(len(people), bool)
+
+        def reject(reason: str) -> Verdict:
+            return Verdict(reason, none, {})
+
+        self.detail = ""
+        if node_id not in self.node_ids:
+            return reject(UNKNOWN_NODE)
+        if stamp_s > now_s + self.ahead_s:
+            return reject(FUTURE_STAMP)
+        if stamp_s < now_s - self.oldest_s:
+            return reject(TOO_OLD)
         robots = np.asarray(robot_pose, dtype=float).reshape(-1, 3)[:, :2]
-        if self._outside(people) or self._outside(robots):
-            return OUTSIDE_MAP
-        for p in points:
-            if self._outside(np.asarray(p, dtype=float).reshape(-1, 3)[:, :2]):
-                return OUTSIDE_MAP
+        if self._outside(people, "person") or self._outside(robots, "robot"):
+            return reject(OUTSIDE_MAP)
+        for k, p in enumerate(points):
+            if self._outside(np.asarray(p, dtype=float).reshape(-1, 3)[:, :2], f"points[{k}]"):
+                return reject(OUTSIDE_MAP)
+        on_map = self.hallway.inside(people, -self.cfg.map_margin_m) if len(people) else none
+        keep = on_map.copy()
         last = self._last.get(node_id)
-        if last is not None and len(people) and len(last[1]):
+        if last is not None and keep.any() and len(last[1]):
             dt = stamp_s - last[0]
             if 0.0 < dt <= _SPEED_CHECK_MAX_DT_S:
                 # d_i = min_j |p_i - q_j| over the node's previous frame
                 d = np.min(np.linalg.norm(people[:, None, :] - last[1][None, :, :], axis=-1), axis=1)
                 limit = self.cfg.person_speed_max_mps * dt + self.cfg.position_noise_m
-                if np.any((d > limit) & (d < self.cfg.same_person_m)):
-                    return TOO_FAST
+                keep &= ~((d > limit) & (d < self.cfg.same_person_m))
+        dropped = {}
+        if not on_map.all():
+            dropped[OUTSIDE_MAP] = int((~on_map).sum())
+        if (on_map & ~keep).any():
+            dropped[TOO_FAST] = int((on_map & ~keep).sum())
         if last is None or stamp_s > last[0]:
-            self._last[node_id] = (float(stamp_s), people.copy())
-        return None
+            self._last[node_id] = (float(stamp_s), people[on_map].copy())
+        return Verdict(None, keep, dropped)
 
 
 class RobotStateScreen:

@@ -123,9 +123,13 @@ def _screen() -> pl.DetectionScreen:
     return pl.DetectionScreen([n.id for n in SITE.nodes], HALLWAY, SITE.plausibility, SITE.tracker)
 
 
-def _check(screen, node="isn1", dt=0.0, xy=(3.0, 0.0), now=T0, robot=np.zeros((0, 3)), points=()):
-    pose = np.array([[*xy, 0.0]]) if xy is not None else np.zeros((0, 3))
+def _verdict(screen, node="isn1", dt=0.0, xy=(3.0, 0.0), now=T0, robot=np.zeros((0, 3)), points=()):
+    pose = np.array([[*p, 0.0] for p in np.atleast_2d(xy)]) if xy is not None else np.zeros((0, 3))
     return screen.check(node, now + dt, now + 0.05, pose=pose, robot_pose=robot, points=points)
+
+
+def _check(screen, **kw):
+    return _verdict(screen, **kw).reason
 
 
 @pytest.mark.parametrize(
@@ -138,7 +142,7 @@ def _check(screen, node="isn1", dt=0.0, xy=(3.0, 0.0), now=T0, robot=np.zeros((0
         (dict(dt=-T0), pl.TOO_OLD),  # epoch zero
         (dict(dt=-3.0), pl.TOO_OLD),
         (dict(xy=(1e9, 0.0)), pl.OUTSIDE_MAP),
-        (dict(xy=(5.0, 3.0)), pl.OUTSIDE_MAP),  # behind the wall of corridor A
+        (dict(xy=(5.0, 10.0)), pl.OUTSIDE_MAP),  # 8 m behind the wall of corridor A: no camera looks there
         (dict(robot=np.array([[1e9, 0.0, 0.0]])), pl.OUTSIDE_MAP),
         (dict(points=(np.array([[3.0, 0.0, 1.0], [3.0, 1e9, 1.0]]),)), pl.OUTSIDE_MAP),
     ],
@@ -156,12 +160,28 @@ def test_detection_screen_believes_ordinary_frames_late_ones_and_offsets_it_corr
     assert _check(s, xy=None) is None  # nobody in view
 
 
-def test_detection_screen_rejects_a_person_faster_than_anybody_walks():
+def test_detection_screen_drops_a_person_faster_than_anybody_walks():
     s = _screen()
     assert _check(s, xy=(3.0, 0.0)) is None
-    assert _check(s, dt=0.1, xy=(4.0, 0.0)) == pl.TOO_FAST  # 1 m in 0.1 s
-    assert _check(s, dt=0.1, xy=(3.2, 0.0)) is None  # 2 m/s: a walk
-    assert _check(s, dt=0.2, xy=(7.0, 0.0)) is None  # 3.8 m away: somebody else entering the view
+    v = _verdict(s, dt=0.1, xy=[(4.0, 0.0), (3.1, 0.0)])  # 1 m in 0.1 s; 1 m/s
+    assert v.reason is None and v.keep.tolist() == [False, True] and v.dropped == {pl.TOO_FAST: 1}
+    v = _verdict(s, dt=0.2, xy=[(3.3, 0.0), (7.0, 0.0)])  # 1 m/s: a walk; 3.9 m away: somebody new
+    assert v.keep.all() and not v.dropped
+
+
+def test_detection_screen_drops_a_person_behind_a_wall_and_keeps_the_rest():
+    v = _verdict(_screen(), xy=[(3.0, 0.0), (5.0, 3.0)])  # the second 1.25 m behind the wall of corridor A
+    assert v.reason is None and v.keep.tolist() == [True, False] and v.dropped == {pl.OUTSIDE_MAP: 1}
+
+
+def test_select_people_keeps_the_views_of_the_kept_persons():
+    from bench.samples import node_detections
+    from central_layer.frames import NodeFrame
+
+    frame = NodeFrame.from_message(node_detections(3, views_per_person=2), 0.0)
+    sub = frame.select_people(np.array([True, False, True]))
+    assert sub.n_persons == 2 and sub.view_person.tolist() == [0, 0, 1, 1]
+    assert np.array_equal(sub.view_mean[2:], frame.view_mean[4:]) and np.array_equal(sub.joints[1], frame.joints[2])
 
 
 def test_perception_loop_counts_rejections_by_reason_and_ignores_ghost_nodes():

@@ -77,7 +77,8 @@ def test_flood_and_edge_loss(tmp_path: Path) -> None:
         assert bridge is not None
         print("bridge rejected:", dict(bridge.rejected), "counters:", dict(bridge.counters))
         assert sum(v for k, v in bridge.rejected.items() if k != "unauthorised_source") >= 500
-        assert bridge.rejected.get("unauthorised_source", 0) + bridge.counters.get("unauthorised_source", 0) >= 500
+        # LocalSystem signs the CL's commands: the rogue's (unsigned) never get past the signature check
+        assert bridge.rejected.get("unsigned", 0) + bridge.rejected.get("unauthorised_source", 0) >= 500
         for _, state in system.rec.states:
             assert np.all(np.abs(state.commanded) <= limits + 1e-9)
         assert _speed(_states_since(system, flood_end)[-1][1]) > 0.05, "the bed should still be driven by the CL"

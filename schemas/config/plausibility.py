@@ -23,12 +23,19 @@ class PlausibilityConfig(Section):
         "Unset: tracker.clock_max_offset_s + 0.2 s (the largest clock offset the tracker corrects, plus jitter).",
     )
     map_margin_m: float = Field(
-        0.5, ge=0, le=10.0, description="A person or robot farther than this outside the hallway is rejected (outside_map)."
+        0.5, ge=0, le=10.0,
+        description="A person farther than this outside the hallway is dropped from its frame (a false detection "
+        "behind a wall, a reflection); the rest of the frame is used.",
+    )
+    map_reject_m: float = Field(
+        5.0, gt=0, le=1000.0,
+        description="A message with any position (person, joint, Gaussian mean, robot) farther than this outside "
+        "the hallway is rejected whole (outside_map): no camera of the site sees there.",
     )
     person_speed_max_mps: float = Field(
         3.0, gt=0, le=15.0,
         description="Speed no person exceeds (a brisk run in a ward); a node's person that moved faster since its "
-        "previous frame is rejected (too_fast).",
+        "previous frame is dropped from the frame (too_fast).",
     )
     position_noise_m: float = Field(
         0.5, ge=0, le=5.0,
