@@ -33,14 +33,16 @@ rest of the frame is used, and the drops are counted by reason:
 `RobotStateScreen` (central layer and world, every RobotState), with
 `(p, s)` the last believed position and stamp, `a` its arrival:
 
-- ``future_stamp``: `s' > t + ahead`; ``old_stamp``: `s' <= s` (a reordered or
-  replayed state);
+- ``future_stamp``: `s' > t + ahead`;
 - ``outside_map``: the bed's centre farther than `map_margin_m` outside;
 - ``robot_jump``: `|p' - p| > 1.2 v_max dt + robot_jump_m` with
-  `dt = min(s' - s, t - a + 0.1 s)`: the displacement the bed can make in the
-  time that passed, where the time is bounded by the receiver's own clock so
-  a forged stamp buys no distance (1.2: the centre speed may exceed the wheel
-  speed slightly when both axles steer);
+  `dt = min(|s' - s|, t - a + 0.1 s)`: the displacement the bed can make in
+  the time that passed, where the time is bounded by the receiver's own clock
+  so a forged stamp buys no distance (1.2: the centre speed may exceed the
+  wheel speed slightly when both axles steer). Stamps need not increase: a
+  reordered or replayed state within reach is harmless, and demanding
+  increasing stamps would let one plausible state stamped ahead lock the real
+  ones out;
 - after `robot_resync_s` without a believed state the next plausible one is
   believed wherever it is (the bridge restarted, the bed was pushed by hand).
 """
@@ -54,11 +56,10 @@ import numpy as np
 UNKNOWN_NODE = "unknown_node"
 FUTURE_STAMP = "future_stamp"
 TOO_OLD = "too_old"
-OLD_STAMP = "old_stamp"
 OUTSIDE_MAP = "outside_map"
 TOO_FAST = "too_fast"
 ROBOT_JUMP = "robot_jump"
-REASONS = (UNKNOWN_NODE, FUTURE_STAMP, TOO_OLD, OLD_STAMP, OUTSIDE_MAP, TOO_FAST, ROBOT_JUMP)
+REASONS = (UNKNOWN_NODE, FUTURE_STAMP, TOO_OLD, OUTSIDE_MAP, TOO_FAST, ROBOT_JUMP)
 
 _AHEAD_JITTER_S = 0.2
 _SPEED_CHECK_MAX_DT_S = 2.0
@@ -167,9 +168,7 @@ class RobotStateScreen:
             return OUTSIDE_MAP
         last = self._last
         if last is not None and now_s - last[2] <= self.cfg.robot_resync_s:
-            if stamp_s <= last[1]:
-                return OLD_STAMP
-            dt = min(stamp_s - last[1], max(now_s - last[2], 0.0) + _ARRIVAL_SLACK_S)
+            dt = min(abs(stamp_s - last[1]), max(now_s - last[2], 0.0) + _ARRIVAL_SLACK_S)
             if float(np.hypot(*(xy - last[0]))) > _CENTRE_SPEED_FACTOR * self.v_max * dt + self.cfg.robot_jump_m:
                 return ROBOT_JUMP
         self._last = (xy.copy(), float(stamp_s), float(now_s))

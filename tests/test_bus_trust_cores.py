@@ -218,7 +218,8 @@ def test_robot_state_screen_follows_a_driving_bed_and_rejects_a_jump_to_the_goal
     # a forged stamp far ahead buys no distance: the receiver's clock bounds the time
     assert s.check(np.array([x + 0.035 * 39 + 0.6, 0.0, 0.0]), t + 0.6, t + 0.02) == pl.ROBOT_JUMP
     assert s.check(np.array([x + 0.035 * 40, 0.0, 0.0]), t, t + 0.02) is None  # the real one goes on
-    assert s.check(np.array([x + 0.035 * 40, 0.0, 0.0]), t, t + 0.03) == pl.OLD_STAMP  # replayed
+    # a state replayed from 1 s ago, when the bed was 0.7 m back: a jump
+    assert s.check(np.array([x + 0.035 * 20, 0.0, 0.0]), t - 1.0, t + 0.03) == pl.ROBOT_JUMP
     assert s.check(np.array([1e9, 0.0, 0.0]), t + 0.1, t + 0.1) == pl.OUTSIDE_MAP
     assert s.check(np.array([x, 0.0, 0.0]), t + 600.0, t + 0.1) == pl.FUTURE_STAMP
 
