@@ -230,3 +230,22 @@ def test_robot_state_screen_resyncs_after_silence():
     assert s.check(np.array([8.0, 0.0, 0.0]), T0 + 0.1, T0 + 0.1) == pl.ROBOT_JUMP
     later = T0 + SITE.plausibility.robot_resync_s + 0.5
     assert s.check(np.array([8.0, 0.0, 0.0]), later, later) is None  # the bridge restarted elsewhere
+
+
+# -- a missing key is a one-line start-up error ---------------------------------------------
+
+
+@pytest.mark.parametrize("process, key", [("bridge", "bridge.command_public_key"), ("central", "central.command_key")])
+def test_a_missing_key_file_is_a_one_line_error_with_exit_code_2(tmp_path, process, key):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "sapcope.cli", process, "--site", str(REPO / "deploy" / "site.toml"),
+         "--set", f'{key}="{tmp_path / "nope.pem"}"'],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )
+    out = (proc.stdout + proc.stderr).strip().splitlines()
+    assert proc.returncode == 2, out
+    assert any(key in line and "nope.pem does not exist" in line for line in out), out
+    assert not any("Traceback" in line for line in out), out
