@@ -124,11 +124,10 @@ class DetectionScreen:
         if stamp_s < now_s - self.oldest_s:
             return reject(TOO_OLD)
         robots = np.asarray(robot_pose, dtype=float).reshape(-1, 3)[:, :2]
-        if self._outside(people, "person") or self._outside(robots, "robot"):
+        # one test over every position (the cost is per call, not per point)
+        xy = np.concatenate([people, robots, *(np.asarray(p, dtype=float).reshape(-1, 3)[:, :2] for p in points)])
+        if self._outside(xy, "position"):
             return reject(OUTSIDE_MAP)
-        for k, p in enumerate(points):
-            if self._outside(np.asarray(p, dtype=float).reshape(-1, 3)[:, :2], f"points[{k}]"):
-                return reject(OUTSIDE_MAP)
         on_map = self.hallway.inside(people, -self.cfg.map_margin_m) if len(people) else none
         keep = on_map.copy()
         last = self._last.get(node_id)
