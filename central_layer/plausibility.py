@@ -158,6 +158,10 @@ class RobotStateScreen:
         self.v_max = float(v_max)
         self._last: tuple[np.ndarray, float, float] | None = None  # (xy (2,), stamp s, arrival s)
 
+    def anchor(self, pose: np.ndarray, now_s: float) -> None:
+        """Start from a known pose (the world knows where the bed starts): the first state must be near it."""
+        self._last = (np.asarray(pose, dtype=float)[:2].copy(), float(now_s), float(now_s))
+
     def check(self, pose: np.ndarray, stamp_s: float, now_s: float) -> str | None:
         """`pose (3,)` [x, y, psi] stamped `stamp_s` (sender's clock), received at `now_s`. None if believed."""
         xy = np.asarray(pose, dtype=float)[:2]

@@ -232,6 +232,7 @@ class WorldNode:
             dt = cfg.physics_dt_s
             truth_period = 1.0 / cfg.truth_rate_hz
             t0 = time.monotonic()
+            self.robot_screen.anchor(self.robot_pose, time.time_ns() * 1e-9)  # the bed starts where the scenario says
             started_at = None if self.wait_for_robot else t0
             if started_at is not None:
                 self.started_ns = time.time_ns()

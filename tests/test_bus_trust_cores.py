@@ -224,6 +224,13 @@ def test_robot_state_screen_follows_a_driving_bed_and_rejects_a_jump_to_the_goal
     assert s.check(np.array([x, 0.0, 0.0]), t + 600.0, t + 0.1) == pl.FUTURE_STAMP
 
 
+def test_robot_state_screen_anchored_at_the_start_rejects_a_first_state_at_the_goal():
+    s = _robot_screen()
+    s.anchor(np.array([1.5, 0.0, 0.0]), T0)
+    assert s.check(np.array([14.25, 8.5, 1.57]), T0 + 0.5, T0 + 0.5) == pl.ROBOT_JUMP
+    assert s.check(np.array([1.5, 0.0, 0.0]), T0 + 0.5, T0 + 0.5) is None
+
+
 def test_robot_state_screen_resyncs_after_silence():
     s = _robot_screen()
     assert s.check(np.array([2.0, 0.0, 0.0]), T0, T0) is None
