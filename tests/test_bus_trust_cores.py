@@ -256,3 +256,47 @@ def test_a_missing_key_file_is_a_one_line_error_with_exit_code_2(tmp_path, proce
     assert proc.returncode == 2, out
     assert any(key in line and "nope.pem does not exist" in line for line in out), out
     assert not any("Traceback" in line for line in out), out
+
+
+# -- signatures over a real router ---------------------------------------------------------------
+
+
+@pytest.mark.integration
+def test_signed_commands_over_a_real_router(router, tmp_path):
+    """The central layer's signed commands arrive; an unsigned one, one signed by
+    another key and a real signature copied onto a changed payload do not."""
+    import time
+
+    import zenoh
+
+    from schemas import keys
+    from schemas.bus import Bus, zenoh_config
+    from schemas.codec import encode
+    from schemas.config.zenoh import ZenohConfig
+    from schemas.messages import Header, PlanCommand
+
+    signer = signing.Signer.from_file(signing.generate_keypair(tmp_path / "cl")[0])
+    stranger = signing.Signer.from_file(signing.generate_keypair(tmp_path / "x")[0])
+    cfg = ZenohConfig(connect=(router,))
+    key = keys.command("itest", "bed1")
+    cmd = PlanCommand(header=Header(capture_ns=1), robot_id="bed1", u0=np.zeros(4), u_seq=np.zeros((5, 4)),
+                      x_pred=np.zeros((6, 3)), plan_ns=1, valid_until_ns=2)
+    with Bus(cfg, site="itest", process="bridge", source="bed1") as rx, \
+            Bus(cfg, site="itest", process="central", source="cl") as tx, zenoh.open(zenoh_config(cfg)) as rogue:
+        sub = rx.subscriber(key, PlanCommand, verifier=signer.verifier())
+        pub = tx.publisher(key, PlanCommand, signer=signer)
+        raw = rogue.declare_publisher(key)
+        time.sleep(1.0)
+        for _ in range(3):
+            pub.put(cmd)
+        payload = encode(cmd, source="cl", seq=99, send_ns=5)
+        raw.put(payload)
+        raw.put(payload, attachment=stranger.sign(key, payload))
+        raw.put(payload, attachment=signer.sign(key, encode(cmd, source="cl", seq=98, send_ns=5)))
+        deadline = time.monotonic() + 10
+        got = []
+        while time.monotonic() < deadline and (len(got) < 3 or sum(sub.rejected.values()) < 3):
+            got += sub.drain()
+            time.sleep(0.05)
+    assert [m.header.seq for m in got] == [1, 2, 3]
+    assert dict(sub.rejected) == {signing.UNSIGNED: 1, signing.BAD_SIGNATURE: 2}
