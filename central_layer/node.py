@@ -70,8 +70,8 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             log.error("planner unavailable (%s): publishing tracks only", exc)
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
     with Bus(site.zenoh, site=site.site, process="central", source="cl") as bus:
-        det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
-        state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState)
+        det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections, key_check=keys.detections_match)
+        state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState, key_check=keys.robot_match)
         tracks_pub = bus.publisher(keys.tracks(site.site), Tracks)
         cmd_pub = bus.publisher(keys.command(site.site, robot_id), PlanCommand, signer=signer)
         bus.watch_alive(on_change=loop.on_alive)

@@ -27,7 +27,9 @@ then at most one summary per ``log_every_s``); the subscriber keeps running.
 Origin: a publisher made with ``signer`` (``schemas.signing.Signer``) puts
 an Ed25519 signature of (key, payload) in the sample's attachment; a
 subscriber made with ``verifier`` drops every sample whose signature is
-missing (``unsigned``) or wrong (``bad_signature``) before decoding it.
+missing (``unsigned``) or wrong (``bad_signature``) before decoding it. A
+subscriber made with ``key_check(key, message)`` drops a decoded message for
+which it returns a reason (e.g. a payload claiming another node than its key).
 
 Zenoh sessions must not cross a fork: open the Bus in the process that uses
 it (start workers with ``spawn`` or as programs). A bus used in a forked
@@ -165,6 +167,7 @@ class TypedSubscriber(Generic[M]):
         max_bytes: int = MAX_PAYLOAD_BYTES,
         log_every_s: float = 5.0,
         verifier: Any = None,
+        key_check: Callable[[str, M], str | None] | None = None,
     ) -> None:
         self.key = key
         self.message_type = message_type
@@ -177,6 +180,7 @@ class TypedSubscriber(Generic[M]):
         self.rejected: collections.Counter[str] = collections.Counter()
         self._callback = callback
         self._verifier = verifier
+        self._key_check = key_check
         self._queue: collections.deque[M] = collections.deque()
         self._cond = threading.Condition()
         self._log = RateLimitedLog(f"{bus.process}/{bus.source} <- {key}", log_every_s)
@@ -194,6 +198,11 @@ class TypedSubscriber(Generic[M]):
                     self._reject(reason, f"{reason} sample on {sample.key_expr} ({len(payload)} bytes)")
                     return
             message = decode(payload, self.message_type, max_bytes=self.max_bytes)
+            if self._key_check is not None:
+                reason = self._key_check(str(sample.key_expr), message)
+                if reason is not None:
+                    self._reject(reason, f"{reason}: {type(message).__name__} on {sample.key_expr}")
+                    return
         except DecodeError as exc:
             self._reject(exc.reason, str(exc))
             return

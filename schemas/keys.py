@@ -32,6 +32,22 @@ def all_detections(site: str) -> str:
     return f"{ROOT}/{check_name(site, 'site')}/isn/*/detections"
 
 
+KEY_MISMATCH = "key_mismatch"
+
+
+def detections_match(key: str, message) -> str | None:
+    """None if a NodeDetections' `node_id` is the node of the key it came on, else "key_mismatch"
+    (with a per-node ACL, isn1 may publish only on isn/isn1/**: its payload must not claim isn2)."""
+    parts = str(key).split("/")
+    return None if len(parts) == 5 and parts[3] == message.node_id else KEY_MISMATCH
+
+
+def robot_match(key: str, message) -> str | None:
+    """None if a RobotState's / PlanCommand's `robot_id` is the robot of its key, else "key_mismatch"."""
+    parts = str(key).split("/")
+    return None if len(parts) == 5 and parts[3] == message.robot_id else KEY_MISMATCH
+
+
 def tracks(site: str) -> str:
     return f"{ROOT}/{check_name(site, 'site')}/cl/tracks"
 

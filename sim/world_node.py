@@ -226,7 +226,7 @@ class WorldNode:
         with Bus(self.site.zenoh, site=site, process="sim", source="world") as bus:
             truth_pub = bus.publisher(keys.truth(site), WorldTruth)
             health_pub = bus.publisher(keys.health(site, "sim", "world"), Health)
-            state_sub = bus.subscriber(keys.robot_state(site, self.robot_id), RobotState)
+            state_sub = bus.subscriber(keys.robot_state(site, self.robot_id), RobotState, key_check=keys.robot_match)
             print(f"sim running: scenario {self.scenario.name} seed {self.scenario.seed}, "
                   f"{self.model.n_people} people, robot {self.robot_id}", flush=True)
             dt = cfg.physics_dt_s

@@ -184,6 +184,14 @@ def test_select_people_keeps_the_views_of_the_kept_persons():
     assert np.array_equal(sub.view_mean[2:], frame.view_mean[4:]) and np.array_equal(sub.joints[1], frame.joints[2])
 
 
+def test_payload_must_name_the_node_or_robot_of_its_key():
+    from schemas import keys
+
+    det = _detections("isn2", T0, [3.0, 0.0])
+    assert keys.detections_match(keys.detections("ward1", "isn2"), det) is None
+    assert keys.detections_match(keys.detections("ward1", "isn1"), det) == keys.KEY_MISMATCH
+
+
 def test_perception_loop_counts_rejections_by_reason_and_ignores_ghost_nodes():
     loop = PerceptionLoop(SITE)
     assert loop.on_detections(_detections("isn1", T0, [3.0, 0.0]), T0 + 0.05)

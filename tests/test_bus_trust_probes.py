@@ -5,7 +5,8 @@ loopback) by a second Zenoh session that speaks for nobody:
   unsigned and signed with a key that is not the central layer's, and a real
   signed command captured off the bus and replayed later;
 - NodeDetections of a real node stamped +600 s, +5 s, +2 s and at epoch zero,
-  from a ghost node the site does not have, and with people at 1e9 m;
+  from a ghost node the site does not have, with people at 1e9 m, and one on
+  isn1's key claiming to be isn2's;
 - a forged RobotState "at the goal";
 - 2,000 malformed payloads on the detection, state and command keys.
 
@@ -124,6 +125,7 @@ def test_probes_on_a_running_demo(tmp_path: Path) -> None:
             det_pubs["isn1"].put(_detections_payload("isn1", 0.0, [6.0, 0.5]))
             det_pubs["ghost"].put(_detections_payload("ghost", time.time(), [6.0, 0.5]))
             det_pubs["isn2"].put(_detections_payload("isn2", time.time(), [1e9, 1e9]))
+            det_pubs["isn1"].put(_detections_payload("isn2", time.time(), [6.0, 0.5]))  # isn1 posing as isn2
 
             # 3. a forged robot state "at the goal"
             goal = np.asarray(site.central.route[-1], float)
@@ -174,6 +176,7 @@ def test_probes_on_a_running_demo(tmp_path: Path) -> None:
         assert central.rejected.get("detections/too_old", 0) >= 1
         assert central.rejected.get("detections/unknown_node", 0) >= 1
         assert central.rejected.get("detections/outside_map", 0) >= 1
+        assert central.rejected.get("key_mismatch", 0) >= 1
         assert central.rejected.get("robot_state/robot_jump", 0) >= 1
         assert world.rejected.get("robot_state/robot_jump", 0) >= 1
         bus_reasons = {k: v for k, v in central.rejected.items() if "/" not in k}
