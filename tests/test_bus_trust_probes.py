@@ -19,7 +19,6 @@ world, and the bed's applied input must never exceed what the real
 from __future__ import annotations
 
 import random
-import threading
 import time
 from pathlib import Path
 
