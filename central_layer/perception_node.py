@@ -82,7 +82,7 @@ class PerceptionLoop:
 
         self._reject_log = RateLimitedLog("central plausibility", site.plausibility.log_every_s)
 
-    def _reject(self, what: str, reason: str, detail: str, now_s: float) -> None:  # now_s: CL clock (unused)
+    def _reject(self, what: str, reason: str, detail: str) -> None:
         self.rejected[f"{what}/{reason}"] += 1
         self._reject_log.event(f"{what}/{reason}", f"{what} {reason}: {detail}", time.monotonic())
 
@@ -96,7 +96,7 @@ class PerceptionLoop:
                                     points=points)
         if verdict.reason is not None:
             self._reject("detections", verdict.reason, f"node {node!r} stamp {stamp_s - float(arrival_s):+.3f} s "
-                         f"{self.screen.detail}", arrival_s)
+                         f"{self.screen.detail}")
             return False
         for reason, n in verdict.dropped.items():  # single implausible people: not a rejected message
             self.counters[f"people_dropped_{reason}"] = self.counters.get(f"people_dropped_{reason}", 0) + n
@@ -126,7 +126,7 @@ class PerceptionLoop:
             return
         if source not in self.screen.node_ids:  # a node the site does not have: not part of the coverage
             if alive:
-                self._reject("alive", "unknown_node", f"liveliness token of {name!r}", 0.0)
+                self._reject("alive", "unknown_node", f"liveliness token of {name!r}")
             return
         st = self.nodes.setdefault(source, NodeStatus())
         if st.alive != alive:
@@ -137,8 +137,7 @@ class PerceptionLoop:
         """True if the RobotState received at `arrival_s` (CL clock, s) is believed (screened, see module doc)."""
         reason = self.robot_screen.check(np.asarray(msg.pose, float), float(msg.stamp_ns) / NS, float(arrival_s))
         if reason is not None:
-            self._reject("robot_state", reason, f"pose {np.round(np.asarray(msg.pose[:2], float), 2).tolist()}",
-                         arrival_s)
+            self._reject("robot_state", reason, f"pose {np.round(np.asarray(msg.pose[:2], float), 2).tolist()}")
             return False
         return True
 
