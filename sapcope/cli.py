@@ -29,6 +29,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "proxy": ("sapcope.delay_proxy", "Run a userspace TCP delay proxy (latency, jitter, stalls) in front of a router."),
     "config": ("sapcope.config_cmd", "Validate a site config and print a summary (`sapcope config check FILE`)."),
     "bench": ("bench.cli", "Run a benchmark: codec, perception, timing, delay, planner."),
+    "record": ("recorder.record", "Record the bus into an MCAP file (every message as it travelled, plus Foxglove channels)."),
+    "replay": ("recorder.replay", "Publish an MCAP recording on the bus again (recorded spacing, stamps rebased)."),
+    "view": ("recorder.view", "Serve the live bus to Foxglove over a WebSocket (tracks, bed, plan, field, coverage)."),
+    "status": ("recorder.status", "Live terminal view of every process and node: liveliness, rates, latency, rejects."),
+    "render": ("recorder.render", "Draw an MCAP recording's visual channels into a PNG."),
+    "track-error": ("recorder.track_error", "Track error of a recording against the sim's truth; re-run central on it."),
 }
 
 

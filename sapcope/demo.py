@@ -13,6 +13,7 @@ is left behind), and writes a run folder:
                          rejected messages per process, and the other planning metrics
     DIR/trajectory.png   the bed's path and the people's, over the hallway
     DIR/logs/<process>.log
+    DIR/bus.mcap         with --record: every bus message and the Foxglove channels (`sapcope record`)
 
 Exit status 0 when the scenario completed with no collision, 1 otherwise.
 """
@@ -129,6 +130,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default="runs/demo", metavar="DIR", help="run folder (default runs/demo)")
     parser.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                         help="config override passed to every process")
+    parser.add_argument("--record", action="store_true",
+                        help="also run `sapcope record`: every bus message into DIR/bus.mcap (MCAP, for Foxglove/replay)")
     parser.add_argument("--seed", type=int, default=None,
                         help="scenario seed (shorthand for --set sim.seed=N; default: the site's [sim] seed)")
     args = parser.parse_args(argv)
@@ -150,7 +153,8 @@ def main(argv: list[str]) -> int:
           + (f", edge links delayed {args.delay_ms:g} +- {args.jitter_ms:g} ms" if args.delay_ms or args.jitter_ms else ""),
           flush=True)
     system = LocalSystem(site_path, scenario=scenario, run_dir=out, delay_ms=args.delay_ms,
-                         jitter_ms=args.jitter_ms, overrides=args.overrides)
+                         jitter_ms=args.jitter_ms, overrides=args.overrides,
+                         record=(out / "bus.mcap").resolve() if args.record else None)
     rec = system.rec
     with system:
         try:
@@ -184,6 +188,7 @@ def main(argv: list[str]) -> int:
     metrics["seed"] = site.sim.seed
     metrics["delay_ms"], metrics["jitter_ms"] = args.delay_ms, args.jitter_ms
     metrics["failure"] = failure
+    metrics["recording"] = str(out / "bus.mcap") if args.record else None
     metrics["processes_left_behind"] = left
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
     if rec.t:

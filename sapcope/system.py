@@ -83,7 +83,7 @@ class LocalSystem:
 
     def __init__(self, site_path: str | Path, *, scenario: str | None = None, run_dir: str | Path,
                  delay_ms: float = 0.0, jitter_ms: float = 0.0, overrides: tuple[str, ...] | list[str] = (),
-                 extra_args: dict[str, list[str]] | None = None) -> None:
+                 extra_args: dict[str, list[str]] | None = None, record: str | Path | None = None) -> None:
         self.site_path = Path(site_path).resolve()
         self.site: SiteConfig = load_site(self.site_path, list(overrides))
         self.scenario = scenario or self.site.sim.scenario
@@ -91,6 +91,7 @@ class LocalSystem:
         self.delay_ms, self.jitter_ms = delay_ms, jitter_ms
         self.overrides = list(overrides)
         self.extra_args = extra_args or {}
+        self.record_path = Path(record) if record is not None else None  # bus.mcap of `sapcope record`
         self.router_port = free_port()
         self.router_endpoint = f"tcp/127.0.0.1:{self.router_port}"
         self.launcher = Launcher(self.run_dir / "logs")
@@ -128,6 +129,10 @@ class LocalSystem:
                                                     *self.extra_args.get("bridge", [])))
         specs["central"] = ProcessSpec("central", cli("central", *self._common(self.router_endpoint),
                                                       *self.extra_args.get("central", [])))
+        if self.record_path is not None:
+            specs["recorder"] = ProcessSpec("recorder", cli("record", *self._common(self.router_endpoint),
+                                                            "--out", str(self.record_path),
+                                                            *self.extra_args.get("recorder", [])))
         specs["sim"] = ProcessSpec("sim", cli("sim", *self._common(self.router_endpoint), "--scenario", self.scenario,
                                               *self.extra_args.get("sim", [])))
         return specs
@@ -136,7 +141,7 @@ class LocalSystem:
         """The liveliness name ("<process>/<source>") of a launched process."""
         if process.startswith("edge-"):
             return f"edge/{process[5:]}"
-        return {"central": "central/cl", "bridge": f"bridge/{self.site.bridge.robot_id}", "sim": "sim/world"}[process]
+        return {"central": "central/cl", "recorder": "recorder/rec", "bridge": f"bridge/{self.site.bridge.robot_id}", "sim": "sim/world"}[process]
 
     # -- lifecycle ---------------------------------------------------------------------
     def __enter__(self) -> "LocalSystem":

@@ -330,6 +330,15 @@ class Bus:
         self.subscribers.append(subscriber)
         return subscriber
 
+    def raw_publisher(self, key: str, qos: str, *, block: bool = False) -> zenoh.Publisher:
+        """A Zenoh publisher of already encoded payloads on ``key`` with the
+        QoS of delivery class ``qos`` (tools that replay recorded bytes);
+        ``block``: reliable with congestion control BLOCK (back-pressure)."""
+        options = dict(_PUBLISHER_QOS[qos])
+        if block:
+            options.update(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        return self.session.declare_publisher(key, **options)
+
     def watch_alive(self, on_change: Callable[[str, bool], None] | None = None) -> AliveWatcher:
         return AliveWatcher(self, on_change)
 
