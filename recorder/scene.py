@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FRUSTUM_RANGE_M = 12.0
+FRUSTUM_RANGE_M = 8.0
 PERSON_HEIGHT_M = 1.7
 PERSON_RADIUS_M = 0.25
 FIELD_CELL_M = 0.1
