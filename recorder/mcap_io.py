@@ -97,6 +97,7 @@ class BusWriter:
         self._clock = clock
         self._period = flush_period_s
         self._last_flush = clock()
+        self._pending = False
         self.written = 0
         self.unreadable = 0
         self.bytes = 0
@@ -152,14 +153,20 @@ class BusWriter:
                                  sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         self.bytes += len(data)
-        now = self._clock()
-        if now - self._last_flush >= self._period:
+        self._pending = True
+        self.maybe_flush()
+
+    def maybe_flush(self) -> None:
+        """Flush if messages wait and ``flush_period_s`` passed since the last flush
+        (called on every message and by the recorder's loop when the bus is quiet)."""
+        if self._pending and self._clock() - self._last_flush >= self._period:
             self.flush()
 
     def flush(self) -> None:
         """Close the chunk in progress and hand everything to the OS."""
         self._writer.flush()
         self._last_flush = self._clock()
+        self._pending = False
 
     def close(self) -> None:
         """Write the summary (indexes, statistics) and close the file."""

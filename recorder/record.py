@@ -11,7 +11,9 @@ memory is bounded at any rate. The main thread writes the queue into the
 file (``recorder.mcap_io.BusWriter``: one channel per key, its schema, zstd
 chunks flushed every ``--flush-s``) and, unless ``--no-viz``, the visual
 channels for Foxglove (``recorder.visual``). It publishes its Health
-(written, dropped, unreadable, queued) each second.
+(written, dropped, unreadable, queued) each second. It runs at
+``--nice 10`` by default: on a shared machine the control path gets the CPU
+first and the recorder catches up from its queue.
 
 At most lost on SIGKILL: the open chunk (<= ``--flush-s`` seconds of
 messages, <= ``--chunk-kb``) plus the queue (normally empty; bounded as
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -167,6 +170,7 @@ class Recorder:
                 while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                     for item in self.queue.get_all(0.05):
                         self._write(*item)
+                    self.writer.maybe_flush()
                     health.tick(status="degraded" if self.queue.dropped else "ok", counters=self.counters())
             finally:
                 for sub in subs:
@@ -196,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-messages", type=int, default=20000, help="queue bound in messages (drops beyond)")
     p.add_argument("--queue-mb", type=float, default=256.0, help="queue bound in MiB (drops beyond)")
     p.add_argument("--name", default="rec", help="this recorder's source name (liveliness recorder/NAME)")
+    p.add_argument("--nice", type=int, default=10,
+                   help="CPU niceness added to this process (default 10: on a shared machine the control path "
+                        "wins the CPU; the bounded queue absorbs the recorder's delays; 0 to keep)")
     return p
 
 
@@ -205,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     site = site_from_args(args)
+    if args.nice:
+        # Before the Zenoh session opens: its threads inherit the niceness (Linux: per thread).
+        os.nice(max(0, args.nice))
     if args.duration is not None and args.duration <= 0:
         raise SystemExit("sapcope record: --duration must be > 0")
     recorder = Recorder(
