@@ -191,8 +191,9 @@ def read_site_metadata(path: str | Path) -> dict[str, str] | None:
     return None
 
 
-def load_recorded_site(path: str | Path):
-    """The SiteConfig a recording was made with (from its metadata), or None."""
+def load_recorded_site(path: str | Path, extra_overrides: Iterable[str] = ()):
+    """The SiteConfig a recording was made with (from its metadata, then
+    ``extra_overrides``), or None."""
     import tempfile
 
     from schemas.config import load_site
@@ -203,7 +204,7 @@ def load_recorded_site(path: str | Path):
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(meta["toml"])
     try:
-        return load_site(f.name, json.loads(meta.get("overrides") or "[]"))
+        return load_site(f.name, [*json.loads(meta.get("overrides") or "[]"), *extra_overrides])
     finally:
         Path(f.name).unlink(missing_ok=True)
 

@@ -11,9 +11,8 @@ memory is bounded at any rate. The main thread writes the queue into the
 file (``recorder.mcap_io.BusWriter``: one channel per key, its schema, zstd
 chunks flushed every ``--flush-s``) and, unless ``--no-viz``, the visual
 channels for Foxglove (``recorder.visual``). It publishes its Health
-(written, dropped, unreadable, queued) each second. It runs at
-``--nice 10`` by default: on a shared machine the control path gets the CPU
-first and the recorder catches up from its queue.
+(written, dropped, unreadable, queued) each second. Visual messages are
+decoded only when one of their channels is due (``VisualChannels.wants``).
 
 At most lost on SIGKILL: the open chunk (<= ``--flush-s`` seconds of
 messages, <= ``--chunk-kb``) plus the queue (normally empty; bounded as
@@ -128,7 +127,10 @@ class Recorder:
 
     def _write(self, key: str, payload: bytes, recv_ns: int) -> None:
         schema = self.writer.add_wire(key, payload, recv_ns)
-        if self.viz is None or schema not in VISUAL_SCHEMAS:
+        if self.viz is None or schema not in VISUAL_SCHEMAS or not self.viz.wants(schema, recv_ns):
+            items = self.viz.tick(recv_ns) if self.viz is not None else []
+            for topic, t_ns, fox in items:
+                self.write_visual(topic, t_ns, fox)
             return
         from recorder.mcap_io import MESSAGE_BY_SCHEMA
 
@@ -200,9 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-messages", type=int, default=20000, help="queue bound in messages (drops beyond)")
     p.add_argument("--queue-mb", type=float, default=256.0, help="queue bound in MiB (drops beyond)")
     p.add_argument("--name", default="rec", help="this recorder's source name (liveliness recorder/NAME)")
-    p.add_argument("--nice", type=int, default=10,
-                   help="CPU niceness added to this process (default 10: on a shared machine the control path "
-                        "wins the CPU; the bounded queue absorbs the recorder's delays; 0 to keep)")
+    p.add_argument("--nice", type=int, default=0,
+                   help="CPU niceness to add to this process (default 0). Measured: nice 10 did not lower the "
+                        "bridge latency on a loaded machine, and a starved subscriber of the reliable, blocking "
+                        "command key can hold up the router's delivery of commands")
     return p
 
 

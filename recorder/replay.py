@@ -18,6 +18,11 @@ published byte for byte as recorded. Only the bus channels are replayed
 (not the visual ones); ``--keys`` takes Zenoh key expressions (or the
 recorder's short names) matched against the recorded keys.
 
+Commands (``PlanCommand``) are not replayed unless ``--include-commands``:
+rebased, a recorded plan looks fresh to a running bridge, which must never
+move a bed from yesterday's data. (A site with router access control also
+refuses a command put by any subject but the central layer's.)
+
 Receivers with latest-wins queues (perception) may still drop messages
 when they fall behind at ``--speed 0``; their Health counts it.
 """
@@ -59,7 +64,7 @@ def rebase_stamps(payload: bytes, offset_ns: int) -> bytes:
 
 def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] | None = None, loop: bool = False,
            keep_stamps: bool = False, stop: threading.Event | None = None, progress: bool = False,
-           bus=None) -> dict[str, int]:
+           bus=None, include_commands: bool = False) -> dict[str, int]:
     """Publish the recording (see module docstring); returns counters. Opens
     its own Bus (process "replay") unless ``bus`` is given."""
     from recorder.mcap_io import MESSAGE_BY_SCHEMA, iter_records
@@ -72,7 +77,7 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
     if own:
         bus = Bus(site.zenoh, site=site.site, process="replay", source="mcap").open()
     publishers: dict[str, object] = {}
-    counts = {"published": 0, "skipped": 0, "loops": 0, "late_ms_max": 0}
+    counts = {"published": 0, "skipped": 0, "commands_withheld": 0, "loops": 0, "late_ms_max": 0}
     try:
         while not stop.is_set():
             stats: dict = {}
@@ -85,6 +90,9 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
                 message_type = MESSAGE_BY_SCHEMA.get(rec.schema)
                 if message_type is None:
                     counts["skipped"] += 1  # unreadable when recorded: no QoS class, nothing a receiver takes
+                    continue
+                if message_type.QOS == "command" and not include_commands:
+                    counts["commands_withheld"] += 1
                     continue
                 l0 = rec.log_time if l0 is None else l0
                 if speed > 0:
@@ -121,25 +129,38 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
 def main(argv: list[str] | None = None) -> int:
     from recorder.record import key_expressions
     from sapcope.signals import stop_event
-    from sapcope.site_args import add_site_arguments, site_from_args
+    from sapcope.site_args import site_from_args
 
     p = argparse.ArgumentParser(prog="sapcope replay", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("recording", metavar="RUN.mcap")
-    add_site_arguments(p)
+    p.add_argument("--site", default=None, metavar="FILE",
+                   help="site TOML (default: the site stored in the recording)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config value, e.g. --set 'zenoh.connect=[\"tcp/127.0.0.1:7447\"]'")
     p.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
     p.add_argument("--keys", nargs="+", default=None, metavar="KEY",
                    help="only these key expressions / short names (detections tracks cmd state truth health)")
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--keep-stamps", action="store_true", help="publish the recorded bytes unchanged (no rebasing)")
+    p.add_argument("--include-commands", action="store_true",
+                   help="also replay PlanCommands (never next to a live bridge that drives a real bed)")
     args = p.parse_args(argv)
-    site = site_from_args(args)
     if args.speed < 0:
         p.error("--speed must be >= 0")
     if not Path(args.recording).is_file():
         p.error(f"{args.recording} does not exist")
+    if args.site is not None:
+        site = site_from_args(args)
+    else:
+        from recorder.mcap_io import load_recorded_site
+
+        site = load_recorded_site(args.recording, args.overrides)
+        if site is None:
+            p.error(f"{args.recording} holds no site config: pass --site FILE")
     keys = key_expressions(site.site, args.keys) if args.keys else None
     counts = replay(args.recording, site, speed=args.speed, key_exprs=keys, loop=args.loop,
-                    keep_stamps=args.keep_stamps, stop=stop_event(), progress=True)
+                    keep_stamps=args.keep_stamps, stop=stop_event(), progress=True,
+                    include_commands=args.include_commands)
     print(f"replay: done, {counts}", flush=True)
     return 0

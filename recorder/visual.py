@@ -13,7 +13,7 @@ Topics (Foxglove schema, rate cap):
     /tf            FrameTransforms  world -> bed (<= 20 Hz)
     /viz/plan      SceneUpdate      the MPC's predicted path (every PlanCommand, <= 20 Hz)
     /viz/truth     SceneUpdate      the sim's true people (<= 10 Hz)
-    /viz/ps_field  Grid             personal-space field of the person tracks (2 Hz)
+    /viz/ps_field  Grid             personal-space field of the person tracks (1 Hz)
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from recorder import scene
 from schemas.messages import Health, Message, PlanCommand, RobotState, Tracks, WorldTruth
 
 RATE_HZ = {"/viz/site": 1.0, "/viz/tracks": 20.0, "/viz/bed": 20.0, "/tf": 20.0, "/viz/plan": 20.0,
-           "/viz/truth": 10.0, "/viz/ps_field": 2.0}
+           "/viz/truth": 10.0, "/viz/ps_field": 1.0}
 TOPICS = tuple(RATE_HZ)
 
 
@@ -46,6 +46,19 @@ class VisualChannels:
             return False
         self._next[topic] = t_ns + int(1e9 / RATE_HZ[topic])
         return True
+
+    _TOPICS_OF = {"sapcope.Tracks": ("/viz/tracks", "/viz/ps_field"), "sapcope.RobotState": ("/viz/bed", "/tf"),
+                  "sapcope.PlanCommand": ("/viz/plan",), "sapcope.WorldTruth": ("/viz/truth",)}
+
+    def wants(self, schema: str, t_ns: int) -> bool:
+        """Whether a message of ``schema`` arriving at ``t_ns`` would be drawn
+        (so callers decode only those): Health always (it sets the coverage),
+        the others when one of their topics is due. The field uses the latest
+        tracks, so Tracks are wanted when the field is due too."""
+        topics = self._TOPICS_OF.get(schema)
+        if topics is None:
+            return schema == "sapcope.Health"
+        return any(t_ns >= self._next.get(topic, 0) for topic in topics)
 
     def on_message(self, msg: Message, t_ns: int) -> list[tuple[str, int, Any]]:
         from recorder import foxglove_msgs as fx

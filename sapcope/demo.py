@@ -197,7 +197,7 @@ def main(argv: list[str]) -> int:
               f"demo {scenario}: {'completed' if metrics['completed'] else 'not completed'}, "
               f"clearance {metrics['clearance_min_m'] or float('nan'):.2f} m")
     print(json.dumps({k: v for k, v in metrics.items() if k not in ("planning", "exit_codes")}, indent=2, default=str))
-    print(f"demo: run folder {out}/ (metrics.json, trajectory.png, logs/)")
+    print(f"demo: run folder {out}/ (metrics.json, trajectory.png, logs/{', bus.mcap' if args.record else ''})")
     if failure:
         print(f"demo: FAILED: {failure}", file=sys.stderr)
     ok = metrics["completed"] and metrics["collisions"] == 0 and not left and not failure

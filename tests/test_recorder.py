@@ -22,7 +22,7 @@ from schemas import keys
 from schemas.bus import Bus
 from schemas.codec import decode, encode
 from schemas.config import load_site
-from schemas.messages import Header, Tracks
+from schemas.messages import Header, PlanCommand, Tracks
 
 from conftest import REPO
 
@@ -131,23 +131,27 @@ def test_replay_keeps_spacing_and_rebases_stamps_or_sends_the_recorded_bytes(rou
     key = keys.tracks("ward1")
     l0 = 1_600_000_000 * 10**9  # recorded in 2020
     payloads = []
-    writer = BusWriter(path)
+    writer = BusWriter(path, site_toml=SITE.read_text(), site_name="ward1")
     for i in range(30):
         t = l0 + i * 20_000_000
         payload = encode(_tracks(t), source="cl", seq=i + 1, send_ns=t)
         payloads.append(payload)
         assert writer.add_wire(key, payload, t + 1_000_000) == "sapcope.Tracks"
+    cmd_key = keys.command("ward1", "bed1")
+    cmd = PlanCommand(robot_id="bed1", u0=np.zeros(4), u_seq=np.zeros((3, 4)), x_pred=np.zeros((4, 3)),
+                      plan_ns=l0, valid_until_ns=l0 + 10**9)
+    writer.add_wire(cmd_key, encode(cmd, source="cl", seq=1, send_ns=l0), l0 + 5_000_000)
     writer.close()
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        (schema,) = summary.schemas.values()
+        schema = next(s for s in summary.schemas.values() if s.name == "sapcope.Tracks")
         doc = json.loads(schema.data)
         assert schema.name == "sapcope.Tracks" and schema.encoding == "jsonschema"
         assert doc["x-wire-version"] == Tracks.VERSION
         assert doc["properties"]["state"]["x-array"] == {"dtype": "<f8", "shape": ["K", 5]}
-        assert [c.topic for c in summary.channels.values()] == [key]
-        assert summary.statistics.message_count == 30
+        assert sorted(c.topic for c in summary.channels.values()) == sorted([key, cmd_key])
+        assert summary.statistics.message_count == 31
 
     setting = f'zenoh.connect=["{router}"]'
     site = load_site(SITE, [setting])
@@ -160,11 +164,15 @@ def test_replay_keeps_spacing_and_rebases_stamps_or_sends_the_recorded_bytes(rou
                 received.append((time.time_ns(), sample.payload.to_bytes()))
 
         sub = bus.session.declare_subscriber(key, on_sample)
+        commands: list[bytes] = []
+        cmd_sub = bus.session.declare_subscriber(cmd_key, lambda sample: commands.append(sample.payload.to_bytes()))
         time.sleep(0.3)
-        for extra, check in ((["--speed", "1"], "rebased"), (["--speed", "0", "--keep-stamps"], "bytes")):
+        # the second run takes the site stored in the recording (and only the router from --set)
+        for extra, check in ((["--site", str(SITE), "--speed", "1"], "rebased"),
+                             (["--speed", "0", "--keep-stamps"], "bytes")):
             received.clear()
             log_path = tmp_path / f"replay_{check}.log"
-            proc = _start(["replay", str(path), "--site", str(SITE), "--set", setting, *extra], open(log_path, "wb"))
+            proc = _start(["replay", str(path), "--set", setting, *extra], open(log_path, "wb"))
             assert proc.wait(60) == 0, log_path.read_text()
             time.sleep(0.3)
             with lock:
@@ -185,4 +193,6 @@ def test_replay_keeps_spacing_and_rebases_stamps_or_sends_the_recorded_bytes(rou
                 assert np.all(m.stamp_ns - m.last_update_ns == 10_000_000)
             gaps_ms = np.diff(arrival) / 1e6
             assert abs(float(np.median(gaps_ms)) - 20.0) < 5.0, gaps_ms
+        assert commands == [], "a recorded PlanCommand was replayed without --include-commands"
         sub.undeclare()
+        cmd_sub.undeclare()

@@ -35,7 +35,9 @@ def test_replayed_detections_give_a_fresh_central_the_live_track_error(tmp_path)
         system.run_for(25.0)
         recorder_health = system.health("recorder")
     assert recorder_health is not None and recorder_health.counters["dropped"] == 0
-    keys_seen = {r.key for r, _ in iter_records(live)}
+    stats: dict = {}
+    keys_seen = {r.key for r, _ in iter_records(live, stats=stats)}
+    assert not stats["truncated"], "the recorder did not finish its file on SIGTERM"
     assert {"sapcope/ward1/isn/isn1/detections", "sapcope/ward1/cl/tracks", "sapcope/ward1/sim/truth"} <= keys_seen
     live_score = score_recording(live)
     counts = rerun_central(live, tmp_path / "rerun.mcap", log_dir=tmp_path / "rerun_logs")
