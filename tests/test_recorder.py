@@ -119,6 +119,8 @@ def test_sigkilled_recorder_leaves_every_message_up_to_its_last_chunk(router, tm
     settled = sum(1 for t, _ in sent if t <= killed_at - (flush_s + 0.5))
     assert len(got) >= settled, f"only {len(got)} messages survived, {settled} were older than a flush period"
     assert len(got) <= 200
+    lost_s = (killed_at - sent[len(got) - 1][0]) if got else float("inf")
+    print(f"SIGKILL after message 200: {len(got)} survived; the newest survivor was sent {lost_s:.2f} s before the kill")
     stats: dict = {}
     assert [r.payload for r, _ in iter_records(out, [key], stats=stats)] == got and stats["truncated"]
 
