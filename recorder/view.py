@@ -23,10 +23,13 @@ log = logging.getLogger("sapcope.view")
 
 
 def _channel_schemas() -> dict[str, object]:
+    """The Foxglove message type of every visual topic."""
     from foxglove.messages import FrameTransforms, Grid, SceneUpdate
 
-    return {topic: (FrameTransforms if topic == "/tf" else Grid if topic == "/viz/ps_field" else SceneUpdate)
-            for topic in __import__("recorder.visual", fromlist=["TOPICS"]).TOPICS}
+    from recorder.visual import TOPICS
+
+    kinds = {"/tf": FrameTransforms, "/viz/ps_field": Grid}
+    return {topic: kinds.get(topic, SceneUpdate) for topic in TOPICS}
 
 
 def serve(site, *, host: str = "127.0.0.1", port: int = 8765, stop: threading.Event,

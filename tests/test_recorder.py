@@ -22,7 +22,7 @@ from schemas import keys
 from schemas.bus import Bus
 from schemas.codec import decode, encode
 from schemas.config import load_site
-from schemas.messages import Header, PlanCommand, Tracks
+from schemas.messages import Header, PlanCommand, RobotState, Tracks
 
 from conftest import REPO
 
@@ -198,3 +198,19 @@ def test_replay_keeps_spacing_and_rebases_stamps_or_sends_the_recorded_bytes(rou
         assert commands == [], "a recorded PlanCommand was replayed without --include-commands"
         sub.undeclare()
         cmd_sub.undeclare()
+
+
+def test_rebase_moves_every_stamp_but_keeps_absent_ones_at_zero():
+    from recorder.replay import rebase_stamps
+
+    state = RobotState(header=Header(capture_ns=5_000), robot_id="bed1", stamp_ns=7_000, pose=np.zeros(3),
+                       velocity=np.zeros(3), wheel_speed=np.zeros(2), steering=np.zeros(2), commanded=np.zeros(4),
+                       last_cmd_seq=3, last_cmd_capture_ns=0)
+    moved = decode(rebase_stamps(encode(state, source="b", seq=9, send_ns=8_000), 1_000_000), RobotState)
+    assert (moved.header.capture_ns, moved.header.send_ns, moved.stamp_ns) == (1_005_000, 1_008_000, 1_007_000)
+    assert moved.last_cmd_capture_ns == 0 and moved.last_cmd_seq == 3 and moved.header.seq == 9
+    tracks = _tracks(10_000_000_000)
+    tracks = tracks.model_copy(update={"last_update_ns": np.array([0, 9_990_000_000, 5], np.int64)})
+    back = decode(rebase_stamps(encode(tracks), -1_000), Tracks)
+    assert back.last_update_ns.tolist() == [0, 9_989_999_000, 0]  # absent stays 0; clipped at 0, never negative
+    assert np.array_equal(back.state, tracks.state)
