@@ -5,7 +5,7 @@ One Zenoh session (process "recorder"), raw subscribers on the site's keys
 (default ``sapcope/<site>/**``; ``--keys`` takes key expressions or the
 short names detections, tracks, cmd, state, truth, health). Zenoh's
 callback thread only stamps the receive time and appends ``(key, payload,
-t)`` to a queue bounded in messages and bytes (``--queue-messages``,
+t)`` (no wake-up: the writer polls every 50 ms) to a queue bounded in messages and bytes (``--queue-messages``,
 ``--queue-mb``): when it is full the new message is dropped and counted, so
 memory is bounded at any rate. The main thread writes the queue into the
 file (``recorder.mcap_io.BusWriter``: one channel per key, its schema, zstd
@@ -83,13 +83,13 @@ class SampleQueue:
             self._items.append((key, payload, recv_ns))
             self._bytes += len(payload)
             self.peak = max(self.peak, len(self._items))
-            self._cond.notify()
-            return True
+            return True  # no notify: the writer polls (one wake-up per period, not per message)
 
-    def get_all(self, timeout: float) -> list[tuple[str, bytes, int]]:
+    def get_all(self, wait_s: float) -> list[tuple[str, bytes, int]]:
+        """Everything queued, after sleeping ``wait_s`` if nothing is."""
+        if not self._items and wait_s > 0:
+            time.sleep(wait_s)
         with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
             items = list(self._items)
             self._items.clear()
             self._bytes = 0
