@@ -30,8 +30,10 @@ COPY app_layer ./app_layer
 COPY sim ./sim
 COPY bench ./bench
 COPY sapcope ./sapcope
+COPY recorder ./recorder
 COPY deploy ./deploy
-RUN pip install ".[serial]"
+# viz: `sapcope record|replay|view|render` (mcap, foxglove-sdk)
+RUN pip install ".[serial,viz]"
 # numba's machine code for the pose / tracking kernels, compiled at build time
 # into a cache the runtime user can read (and refresh)
 ENV NUMBA_CACHE_DIR=/opt/sapcope/numba_cache
