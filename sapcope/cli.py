@@ -38,6 +38,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+_VIZ_MODULES = {"mcap", "foxglove"}  # the `viz` extra of record/replay/view/render
+
+
 def import_command(module_name: str, label: str) -> ModuleType | None:
     """The module implementing a command, or None (said on stderr) when this
     build does not have it; errors inside the module propagate."""
@@ -95,6 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.main(rest) or 0)
     except ConfigError as exc:
         print(f"sapcope {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if exc.name not in _VIZ_MODULES:
+            raise
+        print(f"sapcope {args.command}: needs the viz extra ({exc.name} is missing): pip install 'sap-cope[viz]'",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
