@@ -86,7 +86,8 @@ class LocalSystem:
 
     def __init__(self, site_path: str | Path, *, scenario: str | None = None, run_dir: str | Path,
                  delay_ms: float = 0.0, jitter_ms: float = 0.0, overrides: tuple[str, ...] | list[str] = (),
-                 extra_args: dict[str, list[str]] | None = None, sign_commands: bool = True) -> None:
+                 extra_args: dict[str, list[str]] | None = None, record: str | Path | None = None,
+                 sign_commands: bool = True) -> None:
         self.site_path = Path(site_path).resolve()
         self.site: SiteConfig = load_site(self.site_path, list(overrides))
         self.scenario = scenario or self.site.sim.scenario
@@ -94,6 +95,7 @@ class LocalSystem:
         self.delay_ms, self.jitter_ms = delay_ms, jitter_ms
         self.overrides = list(overrides)
         self.extra_args = dict(extra_args or {})
+        self.record_path = Path(record) if record is not None else None  # bus.mcap of `sapcope record`
         if sign_commands and self.site.central.command_key is None and self.site.bridge.command_public_key is None:
             from schemas.signing import generate_keypair
 
@@ -139,6 +141,10 @@ class LocalSystem:
                                                     *self.extra_args.get("bridge", [])))
         specs["central"] = ProcessSpec("central", cli("central", *self._common(self.router_endpoint),
                                                       *self.extra_args.get("central", [])))
+        if self.record_path is not None:
+            specs["recorder"] = ProcessSpec("recorder", cli("record", *self._common(self.router_endpoint),
+                                                            "--out", str(self.record_path),
+                                                            *self.extra_args.get("recorder", [])))
         specs["sim"] = ProcessSpec("sim", cli("sim", *self._common(self.router_endpoint), "--scenario", self.scenario,
                                               *self.extra_args.get("sim", [])))
         return specs
@@ -147,7 +153,7 @@ class LocalSystem:
         """The liveliness name ("<process>/<source>") of a launched process."""
         if process.startswith("edge-"):
             return f"edge/{process[5:]}"
-        return {"central": "central/cl", "bridge": f"bridge/{self.site.bridge.robot_id}", "sim": "sim/world"}[process]
+        return {"central": "central/cl", "recorder": "recorder/rec", "bridge": f"bridge/{self.site.bridge.robot_id}", "sim": "sim/world"}[process]
 
     # -- lifecycle ---------------------------------------------------------------------
     def __enter__(self) -> "LocalSystem":
