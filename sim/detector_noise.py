@@ -11,6 +11,10 @@ Reference noise model (issue 3; all values in `SimNoiseConfig`):
 4. each visible joint is dropped with `drop_rate` (8 %);
 5. pixel noise N(0, sigma^2) per coordinate, sigma = px_sigma_base (1.5 px)
    + px_sigma_box_frac (2 %) x box height;
+   (mismatch studies: Student-t of `px_tail_dof` degrees of freedom instead of the
+   Gaussian, and with `outlier_joint_rate` a joint displaced uniformly by up to
+   `outlier_box_frac` x box height in x and y; both off by default, and then no
+   extra random numbers are drawn);
 6. with `lr_swap_rate` (2 %) the whole view is left/right mirrored (joints
    relabelled with FLIP);
 7. Poisson(`false_person_rate`) false people per frame: a phantom body of
@@ -144,7 +148,13 @@ class SimKeypointDetector:
             for i in np.flatnonzero(keep):
                 v = vis[i] & (rng.random(17) >= n.drop_rate)
                 sigma = n.px_sigma_base + n.px_sigma_box_frac * h[i]
-                k = px[i] + rng.normal(0.0, sigma, (17, 2))
+                if n.px_tail_dof > 0:  # Student-t: N(0, 1) / sqrt(chi2(dof) / dof), scale sigma
+                    k = px[i] + sigma * rng.standard_t(n.px_tail_dof, (17, 2))
+                else:
+                    k = px[i] + rng.normal(0.0, sigma, (17, 2))
+                if n.outlier_joint_rate > 0:  # gross outliers: a joint put on the wrong spot
+                    out = rng.random(17) < n.outlier_joint_rate
+                    k = k + out[:, None] * rng.uniform(-1.0, 1.0, (17, 2)) * n.outlier_box_frac * h[i]
                 if rng.random() < n.lr_swap_rate:
                     k, v = k[list(FLIP)], v[list(FLIP)]
                 kp_list.append(np.where(v[:, None], k, 0.0))

@@ -96,12 +96,16 @@ def _rot_z(vec: np.ndarray, ang: np.ndarray) -> np.ndarray:
 
 
 def pose_joints(
-    position: np.ndarray, heading: np.ndarray, speed: np.ndarray, phase: np.ndarray, body: Body
+    position: np.ndarray, heading: np.ndarray, speed: np.ndarray, phase: np.ndarray, body: Body,
+    bend: np.ndarray | None = None,
 ) -> np.ndarray:
     """Joints (P, 17, 3) of walking people.
 
     position (P, 2) pelvis on the floor [m], heading (P,) [rad], speed (P,) [m/s],
-    phase (P,) gait phase of the left leg [rad], body with P people.
+    phase (P,) gait phase of the left leg [rad], body with P people; bend (P,) [rad] or None:
+    the upper body (head, shoulders, arms) pitched forward about the hip centre by this
+    angle (bending over a bed or a trolley), x' = x cos b + z sin b, z' = z cos b - x sin b
+    in the body frame (x forward, z up, the hip centre at the origin).
     """
     position = np.asarray(position, dtype=float).reshape(-1, 2)
     p = position.shape[0]
@@ -147,6 +151,11 @@ def pose_joints(
     j[:, 0:5] = sh_c[:, None, :] + b.head[:, None, None] * head_off[None] + np.array([0.0, 0.0, 0.0])
     j[:, 0:5, 0] += (b.head * 0.02 * s)[:, None]  # head slightly ahead when walking fast
     j[:, 5:11] = _rot_z(j[:, 5:11], thorax_rot[:, None])
+    if bend is not None:
+        b_ = np.broadcast_to(np.asarray(bend, dtype=float), (p,))[:, None]
+        x_, z_ = j[:, 0:11, 0].copy(), j[:, 0:11, 2].copy()
+        j[:, 0:11, 0] = x_ * np.cos(b_) + z_ * np.sin(b_)
+        j[:, 0:11, 2] = z_ * np.cos(b_) - x_ * np.sin(b_)
 
     # pelvis height, lateral sway, then the world transform
     j[..., 2] += (pelvis_z + 0.0)[:, None]

@@ -1,9 +1,11 @@
 """People walking along the L-shaped hallway, for the perception bench.
 
 Each walker follows the hallway centreline (corridor A along x, then the left
-turn into corridor B) in one direction, offset into a lane, at its own speed;
-at the end of the path it slows, turns on the spot and walks back in a new
-lane. Corners are rounded (Chaikin corner cutting), so headings turn
+turn into corridor B) in one direction, offset into a lane (pulled towards the path
+where the lane would leave the free space, at the L's inner corner), at its own speed;
+its body turns towards where it walks at up to `MAX_WALK_YAW_RATE`;
+near the end of the path (0.3 to `END_MARGIN_MAX` m before it, drawn at every turn) it
+slows, turns on the spot and walks back in a new lane. Corners are rounded (Chaikin corner cutting), so headings turn
 smoothly. People coming towards each other shift their lane to pass
 (a simple lateral avoidance), so they pass each other close by, which is what
 stresses occlusion and association. Seeded and deterministic.
@@ -22,6 +24,30 @@ from sim.skeleton import Body, advance_phase, pose_joints, sample_bodies
 CENTRELINE = np.array([[0.6, 0.0], [14.25, 0.0], [14.25, 9.4]])
 FREE_SPACE = np.array([[0.0, 16.0, -1.75, 1.75], [12.5, 16.0, -1.75, 10.0]])  # [x0, x1, y0, y1]
 WALL_MARGIN = 0.3  # a body's half width: walkers keep this far from the walls
+END_MARGIN_MAX = 2.5  # m: walkers turn round between 0.3 m and this far before the end of the path
+MAX_WALK_YAW_RATE = 3.0  # rad/s: how fast a walking body turns towards where it walks
+
+
+def _fit_lane(pos: np.ndarray, normal: np.ndarray, lane: np.ndarray, iters: int = 12) -> np.ndarray:
+    """The lane offsets (P,) shrunk towards the path so that pos + lane normal stays in the free space.
+
+    Where the rounded path cuts the L's inner corner, an offset into the corner would put the
+    walker into the wall; clamping it back (nearest free point) made it jump up to 1.3 m in one
+    step between the two corridors' walls (and its heading by up to 90 deg). Bisection on the
+    factor f in [0, 1] of the largest offset f lane that is inside; the path itself is inside."""
+    pt = pos + lane[:, None] * normal
+    out = np.linalg.norm(clamp_to_free_space(pt) - pt, axis=1) > 1e-9
+    if not out.any():
+        return lane
+    lo, hi = np.zeros(int(out.sum())), np.ones(int(out.sum()))
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        q = pos[out] + (mid * lane[out])[:, None] * normal[out]
+        ok = np.linalg.norm(clamp_to_free_space(q) - q, axis=1) <= 1e-9
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    lane = lane.copy()
+    lane[out] = lo * lane[out]
+    return lane
 
 
 def clamp_to_free_space(xy: np.ndarray, rects: np.ndarray = FREE_SPACE, margin: float = WALL_MARGIN) -> np.ndarray:
@@ -111,6 +137,7 @@ class Walkers:
         self.turn_target = self.heading.copy()
         self._pos = clamp_to_free_space(pos + (self.lane * self.direction)[:, None] * np.stack([-tan[:, 1], tan[:, 0]], -1))
         self._vel = np.zeros((n, 2))
+        self.end_margin = rng.uniform(0.3, END_MARGIN_MAX, n)  # turn this far before the path's end (m)
 
     def state(self) -> WalkerState:
         return WalkerState(self._pos.copy(), self.heading.copy(), self.speed.copy(), self._vel.copy(), self.phase.copy())
@@ -135,21 +162,29 @@ class Walkers:
         walking = ~self.turning
         self.speed = np.where(walking, self.pref_speed, 0.25)
         s_new = self.s + np.where(walking, self.direction * self.pref_speed * dt, 0.0)
-        at_end = walking & ((s_new <= 0.3) | (s_new >= self.path.length - 0.3))
+        # the end of a walker's way: its own distance from the path's end (drawn anew at every turn),
+        # so walkers do not all turn on the same spot (inside one another)
+        at_end = walking & (((self.direction < 0) & (s_new <= self.end_margin))
+                            | ((self.direction > 0) & (s_new >= self.path.length - self.end_margin)))
         s_new = np.clip(s_new, 0.3, self.path.length - 0.3)
         self.s = s_new
         pos, tan = self.path.at(self.s)
         normal = np.stack([-tan[:, 1], tan[:, 0]], -1)
+        self.lane = _fit_lane(pos, normal * self.direction[:, None], self.lane)
         new_pos = pos + (self.lane * self.direction)[:, None] * normal
         vel = (new_pos - self._pos) / dt
         moving = walking & (np.linalg.norm(vel, axis=1) > 0.05)
-        self.heading = np.where(moving, np.arctan2(vel[:, 1], vel[:, 0]), self.heading)
+        # the body turns towards the walking direction at <= MAX_WALK_YAW_RATE
+        dh = np.angle(np.exp(1j * (np.arctan2(vel[:, 1], vel[:, 0]) - self.heading)))
+        self.heading = np.where(moving, self.heading + np.clip(dh, -MAX_WALK_YAW_RATE * dt, MAX_WALK_YAW_RATE * dt),
+                                self.heading)
         # start a turn at the end of the path: rotate on the spot by pi at 2 rad/s
         if np.any(at_end):
             self.turning |= at_end
             self.direction = np.where(at_end, -self.direction, self.direction)
             self.turn_target = np.where(at_end, self.heading + np.pi, self.turn_target)
             self.lane = np.where(at_end, self.rng.uniform(-0.8, 0.8, n), self.lane)
+            self.end_margin = np.where(at_end, self.rng.uniform(0.3, END_MARGIN_MAX, n), self.end_margin)
         if np.any(self.turning):
             rem = np.angle(np.exp(1j * (self.turn_target - self.heading)))  # wrapped: heading is wrapped each step
             stepang = np.clip(rem, -2.0 * dt, 2.0 * dt)
@@ -162,6 +197,9 @@ class Walkers:
             # drift to the new lane while turning
             new_pos = np.where(self.turning[:, None] | done[:, None], self._pos + np.clip(target - self._pos, -0.3 * dt, 0.3 * dt), new_pos)
             vel = (new_pos - self._pos) / dt
+            # walk on from where the turn ended (the drift need not have reached the new lane)
+            off = np.einsum("ij,ij->i", new_pos - pos2, n2) * self.direction
+            self.lane = np.where(done, np.clip(off, -self.max_lane, self.max_lane), self.lane)
         new_pos = clamp_to_free_space(new_pos)
         vel = (new_pos - self._pos) / dt
         self.heading = np.angle(np.exp(1j * self.heading))

@@ -55,6 +55,16 @@ class SimNoiseConfig(Section):
     box_pad_frac: float = Field(0.08, ge=0, le=1, description="box padding around the keypoints, fraction of height")
     robot_height_m: float = Field(0.7, gt=0, description="height of the bed's 3-D box for robot boxes (m)")
     robot_box_sigma_px: float = Field(3.0, ge=0, description="robot box corner noise (px)")
+    px_tail_dof: float = Field(
+        0.0, ge=0, le=1000, description="0: Gaussian pixel noise; > 0: Student-t with this many degrees of freedom "
+        "and scale sigma (heavier tails; variance sigma^2 dof / (dof - 2))"
+    )
+    outlier_joint_rate: float = Field(
+        0.0, ge=0, le=1, description="probability that a reported joint lands on a wrong spot (a gross outlier)"
+    )
+    outlier_box_frac: float = Field(
+        0.25, ge=0, le=2, description="a gross outlier is displaced uniformly up to this fraction of the box height"
+    )
 
 
 class BackprojectConfig(Section):
