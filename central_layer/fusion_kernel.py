@@ -373,7 +373,8 @@ def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_f
     position (Q, 2) -> out_p (N, 2) and its skeleton joints (Q, 17, 3), valid (Q, 17) -> out_j,
     out_jv; its yaw (Q,), yaw_var (Q,), if finite with yaw_var > 0, enters the cluster's circular
     mean sums ws, wc, wsum (N,) (`cluster_table`) with w = 1 / (yaw_var + yaw_floor_var): added
-    to the nodes' terms (with_nodes), or in place of them.
+    to the nodes' terms (with_nodes; as y + pi where (sin y, cos y) . (ws, wc) < 0 and wsum > 0:
+    front/back flipped against the nodes' mean), or in place of them.
     """
     for q in range(mv_cluster.shape[0]):
         if not ok[q]:
@@ -390,6 +391,10 @@ def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_f
             continue
         w = 1.0 / (v + yaw_floor_var)
         if with_nodes:
+            # one frame's skeleton may face backwards (a view with left and right swapped): where
+            # it is more than 90 deg from the nodes' (temporally filtered) mean, it counts as y + pi
+            if wsum[c] > 0.0 and math.sin(y) * ws[c] + math.cos(y) * wc[c] < 0.0:
+                y = y + math.pi
             ws[c] += w * math.sin(y)
             wc[c] += w * math.cos(y)
             wsum[c] += w

@@ -177,7 +177,10 @@ def test_merge_multiview_and_cluster_yaws_equal_numpy(with_nodes):
     ym, yvm = yaw[q], yaw_var[q]
     good = np.isfinite(ym) & np.isfinite(yvm) & (yvm > 0)
     c, ym, wm = c[good], ym[good], 1.0 / (yvm[good] + 0.08**2)
-    if with_nodes:
+    if with_nodes:  # a skeleton facing away from the nodes' mean counts front/back flipped
+        flip = (r_wsum[c] > 0) & (np.sin(ym) * r_ws[c] + np.cos(ym) * r_wc[c] < 0)
+        ym = np.where(flip, ym + np.pi, ym)
+        assert flip.any() and not flip.all()
         r_ws[c] += wm * np.sin(ym)
         r_wc[c] += wm * np.cos(ym)
         r_wsum[c] += wm

@@ -14,6 +14,17 @@ per tracklet two small Kalman filters:
   unless it is more than `facing_gate` off the current yaw (turning on the
   spot, stepping aside: the lagging velocity would drag the yaw)
 
+Front and back. A torso seen with its left and right joints swapped (a detector's
+left/right mix-up, 2 % of the views; or one whose nose is missed) gives a yaw about pi
+off, and an innovation of ~pi with a Kalman gain of 0.5 would drag the yaw by 90 deg
+(measured on the perception bench: one swapped frame turned the estimate of a person
+standing still by 87 deg, and such frames made most of the yaw RMSE). So a torso yaw
+whose innovation exceeds `flip_gate` (110 deg: a person turning at 2 rad/s changes
+yaw by 11 deg per frame) is taken as front/back flipped and applied as z + pi; if
+`flip_confirm` (3; 2 while the tracklet has at most flip_confirm + 1 measurements) such
+measurements come in a row, the tracklet is the one that is flipped (it started on a
+swapped view) and its yaw is turned by pi instead.
+
 Innovations are wrapped to (-pi, pi]. The defaults (variance floor 20 deg,
 facing 5 deg, gate 60 deg, yaw acceleration 6 rad/s^2) were chosen on the
 perception bench's walkers (seed 0). Tracklets not seen for `max_age_s` are
@@ -39,7 +50,9 @@ class _Track:
     P: np.ndarray  # (4, 4)
     y: np.ndarray  # [yaw, yaw_rate]
     Py: np.ndarray  # (2, 2)
+    seen: float = 0.0  # time of the last measurement
     hits: int = 1
+    flips: int = 0  # torso yaws in a row that looked front/back flipped
 
 
 @dataclass
@@ -55,6 +68,10 @@ class YawFilter:
     min_speed: float = 0.6
     facing_var: float = np.radians(5.0) ** 2
     facing_gate: float = np.radians(60.0)  # velocity direction this far from the yaw: turning or side-stepping
+    flip_gate: float = np.radians(110.0)  # a torso yaw this far from the prediction is front/back flipped
+    flip_confirm: int = 3
+    assoc_yaw_m: float = 0.3  # association cost of opposite yaws (m)
+    huber_k: float = 2.5  # torso yaw innovations beyond this many sd are down-weighted  # so many flipped-looking torso yaws in a row: the tracklet is the flipped one
     tracks: list[_Track] = field(default_factory=list)
 
     def _predict(self, tr: _Track, t: float) -> None:
@@ -83,14 +100,18 @@ class YawFilter:
         """Frame at time t: position (P, 2), torso yaw (P,), yaw_var (P,) -> fused (yaw (P,), yaw_var (P,))."""
         position = np.asarray(position, dtype=float).reshape(-1, 2)
         p = position.shape[0]
-        self.tracks = [tr for tr in self.tracks if t - tr.t <= self.max_age_s]
+        self.tracks = [tr for tr in self.tracks if t - tr.seen <= self.max_age_s]
         for tr in self.tracks:
             self._predict(tr, t)
         assign = np.full(p, -1)
         if self.tracks and p:
             pred = np.array([tr.x[:2] for tr in self.tracks])
             D = np.linalg.norm(position[:, None] - pred[None], axis=-1)
-            r, c = linear_sum_assignment(np.where(D <= self.gate_m, D, 1e6))
+            # cost = distance + assoc_yaw_m (1 - cos(yaw - track yaw)) / 2: two people passing
+            # within a few cm of each other keep their tracklets (their yaws differ)
+            ty = np.array([tr.y[0] for tr in self.tracks])
+            C = D + self.assoc_yaw_m * 0.5 * (1.0 - np.cos(np.asarray(yaw, float)[:, None] - ty[None]))
+            r, c = linear_sum_assignment(np.where(D <= self.gate_m, C, 1e6))
             ok = D[r, c] <= self.gate_m
             assign[r[ok]] = c[ok]
         out_yaw = np.array(yaw, dtype=float)
@@ -101,7 +122,7 @@ class YawFilter:
             rz = max(float(yaw_var[i]), self.min_yaw_var)
             if assign[i] < 0:
                 tr = _Track(t, np.r_[position[i], 0.0, 0.0], np.diag([R[0, 0], R[1, 1], 1.0, 1.0]),
-                            np.array([float(yaw[i]), 0.0]), np.diag([rz, 1.0]))
+                            np.array([float(yaw[i]), 0.0]), np.diag([rz, 1.0]), seen=t)
                 new_tracks.append(tr)
                 continue
             tr = self.tracks[assign[i]]
@@ -112,7 +133,25 @@ class YawFilter:
             tr.x = tr.x + K @ (position[i] - tr.x[:2])
             tr.P = (np.eye(4) - K @ Hm) @ tr.P
             tr.hits += 1
-            self._yaw_update(tr, float(yaw[i]), rz)
+            tr.seen = t
+            z = float(yaw[i])
+            if abs(_wrap(z - tr.y[0])) > self.flip_gate:
+                tr.flips += 1
+                # a young tracklet (born on its first torso yaw, 2 % of which are flipped) turns sooner
+                if tr.flips >= (self.flip_confirm - 1 if tr.hits <= self.flip_confirm + 1 else self.flip_confirm):
+                    tr.y[0] = _wrap(tr.y[0] + np.pi)
+                    tr.y[1] = 0.0
+                    tr.flips = 0
+                else:  # this view is flipped
+                    z = float(_wrap(z + np.pi))
+            else:
+                tr.flips = 0
+            # Huber: an innovation beyond huber_k sd counts with the variance scaled by |nu| / (k sd)
+            nu = abs(float(_wrap(z - tr.y[0])))
+            sd = float(np.sqrt(tr.Py[0, 0] + rz))
+            if nu > self.huber_k * sd:
+                rz = (tr.Py[0, 0] + rz) * nu / (self.huber_k * sd) - tr.Py[0, 0]
+            self._yaw_update(tr, z, rz)
             v = tr.x[2:]
             speed = float(np.hypot(*v))
             heading = float(np.arctan2(v[1], v[0]))
@@ -122,5 +161,9 @@ class YawFilter:
             out_yaw[i] = tr.y[0]
             out_var[i] = tr.Py[0, 0]
             new_tracks.append(tr)
+        # tracklets not seen in this frame coast until max_age_s (a missed detection or an
+        # occluded frame must not restart a person's yaw from one torso measurement)
+        kept = set(assign[assign >= 0].tolist())
+        new_tracks += [tr for k, tr in enumerate(self.tracks) if k not in kept]
         self.tracks = new_tracks
         return out_yaw, out_var
