@@ -287,9 +287,11 @@ def edge_frames(
     while t <= world.t[-1]:
         pos, yaw = world.at(t)
         k = int(round((t - world.t[0]) / (world.t[1] - world.t[0])))
-        speed = np.linalg.norm(world.velocity[min(k, len(world.t) - 1)], axis=1)
-        joints = pose_joints(pos, yaw, speed, phase, body)
-        frame = SimFrame(joints=joints, person_id=np.arange(P, dtype=np.int64), stature=body.stature)
+        speed = np.nan_to_num(np.linalg.norm(world.velocity[min(k, len(world.t) - 1)], axis=1))
+        here = np.isfinite(pos[:, 0]) & np.isfinite(yaw)  # recorded people are absent (NaN) at times
+        joints = pose_joints(np.where(here[:, None], pos, 0.0), np.where(here, yaw, 0.0), speed, phase, body)
+        frame = SimFrame(joints=joints[here], person_id=np.flatnonzero(here).astype(np.int64),
+                         stature=body.stature[here])
         for node, pipe, dets, lidar in sensors:
             d2 = [d.detect(frame, t) for d in dets]
             scan = lidar.scan(frame, t) if lidar is not None else None
@@ -576,14 +578,37 @@ def main(argv: list[str] | None = None) -> int:
                     help="node frames from the full edge pipeline (default) or the node-level noise model")
     ap.add_argument("--fir-reference", action="store_true",
                     help="also fit the best fixed linear predictor of the delayed detections (fir_reference_rows)")
+    ap.add_argument("--pedestrians", type=Path, default=None, metavar="CSV",
+                    help="recorded walkers (t,id,x,y) instead of the simulated ones: windows of the recording "
+                         "inside the hallway's coverage (bench.delay_recorded; e.g. sim/data/crowds/eth.csv)")
+    ap.add_argument("--windows", type=int, default=3, help="with --pedestrians: how many windows")
+    ap.add_argument("--window-s", type=float, default=40.0, help="with --pedestrians: seconds per window")
     ap.add_argument("--quick", action="store_true", help="12 s of synthetic frames (checking only)")
     ap.add_argument("--json", default=None, help="write rows to this path")
     a = ap.parse_args(argv)
     delays = [float(x) for x in a.delays.split(",") if x.strip()]
     if a.quick:
         a.duration, a.source = min(a.duration, 12.0), "synthetic"
-    inputs = bench_inputs(a.people, a.duration, a.seed, a.source)
-    rows = delay_rows(delays, seed=a.seed, jitter_ms=a.jitter_ms, inputs=inputs)
+        a.window_s = min(a.window_s, 12.0)
+    tag = {}
+    if a.pedestrians is not None:
+        from bench.delay_recorded import recorded_world
+        from sim.ped_replay import ReplayFileError
+
+        try:
+            world, windows = recorded_world(a.pedestrians, a.windows, a.window_s)
+        except (ReplayFileError, ValueError) as exc:
+            print(f"bench delay: {exc}", file=sys.stderr)
+            return 2
+        for w in windows:
+            print(f"bench delay: window t0={w.t0:.1f} s, strip x0={w.x0:.2f} m yc={w.yc:.2f} m, "
+                  f"{w.person_s:.0f} person-s", file=sys.stderr)
+        fr = edge_frames(world, seed=a.seed + 1) if a.source == "edge" else synthetic_frames(world, seed=a.seed + 1)
+        inputs = (world, fr)
+        tag = {"walkers": f"recorded:{a.pedestrians.name}"}
+    else:
+        inputs = bench_inputs(a.people, a.duration, a.seed, a.source)
+    rows = [{**r, **tag} for r in delay_rows(delays, seed=a.seed, jitter_ms=a.jitter_ms, inputs=inputs)]
     for r in rows:
         print(json.dumps(r))
     fir = []

@@ -22,7 +22,18 @@ unmatched estimates are false positives and not scored (counted in
 `--out DIR` writes `DIR/<method>.npz` with what was scored, one row per (frame,
 node): t (T,), node (T,) index into `nodes`, nodes (N,), truth_xy (T, P, 2),
 truth_yaw (T, P), est_xy (T, P, 2), est_yaw (T, P), est_joints (T, P, 17, 3),
-NaN where a person was absent or missed; and `DIR/perception_error_map.png`.
+NaN where a person was absent or missed; and `DIR/perception_error_map.png` (mean position error
+per floor cell) and `DIR/perception_yaw_error_map.png` (mean absolute yaw error per floor cell, the
+paper's Fig. 6), one panel per method (cooperative ones included).
+
+Scenarios (`--scenario`, default both; rows tagged "scenario"): `walkers` (people walking the
+hallway, `sim.walkers`) and `not_walking` (people standing and talking, turning on the spot,
+bending over a bed, stepping sideways: `sim.non_walkers`; their truth yaw is where the torso
+faces, not where they move); the second one's files go to `DIR/not_walking/`.
+
+Mismatched detector (`--detector-noise 1,2,heavy`, `bench.detector_mismatch`): the simulated
+detector's noise scaled or heavy-tailed while the estimator keeps its deployed model; rows
+tagged "detector_noise"; files only for the first level.
 """
 
 from __future__ import annotations
@@ -51,6 +62,8 @@ MATCH_GATE_M = 1.0
 DEFAULT_SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
 # built-in scenarios: (people, duration s, seed offset)
 SCENARIOS = ((4, 30.0, 0), (8, 30.0, 1))
+# people who do not walk (sim.non_walkers): (people, duration s, seed offset)
+NOT_WALKING = ((8, 30.0, 2), (8, 30.0, 3))
 RATE_HZ = 10.0
 
 
@@ -91,15 +104,19 @@ def _truth_from_motion(path: Path) -> WalkRecording:
     return WalkRecording(m.t, joints, np.where(present[..., None], pos, np.nan), np.where(present, yaw, np.nan), stature)
 
 
-def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "") -> BenchData:
-    """Render rec through every node's sensors and run both pipelines on the same data."""
+def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "", noise=None) -> BenchData:
+    """Render rec through every node's sensors and run both pipelines on the same data.
+
+    noise: the simulated detector's `SimNoiseConfig` (default the site's reference
+    `[perception.sim_noise]`); the estimator keeps the site's assumed model either way."""
     rng = np.random.default_rng(seed)
+    noise = site.perception.sim_noise if noise is None else noise
     rects = hallway_rects(site.hallway)
     nodes = [n.id for n in site.nodes]
     frames = {"cam_only": {n: [] for n in nodes}, "cam_lidar": {n: [] for n in nodes}}
     sensors = []
     for node in site.nodes:
-        dets = [SimKeypointDetector(VirtualCamera(c), site.perception.sim_noise, rng) for c in node.cameras]
+        dets = [SimKeypointDetector(VirtualCamera(c), noise, rng) for c in node.cameras]
         lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
         pipes = {m: EdgePipeline(node, site.perception, rects) for m in ("cam_only", "cam_lidar")}
         sensors.append((node, pipes, dets, lidar))
@@ -238,8 +255,23 @@ def write_npz(out: Path, method: str, s: Scored, nodes: list[str]) -> None:
                         truth_yaw=s.truth_yaw, est_xy=s.est_xy, est_yaw=s.est_yaw, est_joints=s.est_joints)
 
 
-def error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: float = 0.5) -> None:
-    """PNG: mean position error per floor cell, one panel per method (like the paper's heatmaps)."""
+def _pos_errors(s: Scored) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal position error (n,) [m] of the matched estimates and their truth xy (n, 2)."""
+    ok = np.isfinite(s.est_xy[..., 0]) & np.isfinite(s.truth_xy[..., 0])
+    return np.linalg.norm(s.est_xy - s.truth_xy, axis=-1)[ok], s.truth_xy[ok]
+
+
+def yaw_errors(s: Scored) -> tuple[np.ndarray, np.ndarray]:
+    """Absolute wrapped yaw error (n,) [deg] of the matched estimates and their truth xy (n, 2)."""
+    ok = np.isfinite(s.est_xy[..., 0]) & np.isfinite(s.truth_xy[..., 0]) & np.isfinite(s.est_yaw)
+    ok &= np.isfinite(s.truth_yaw)
+    return np.degrees(np.abs(np.angle(np.exp(1j * (s.est_yaw - s.truth_yaw)))))[ok], s.truth_xy[ok]
+
+
+def _floor_map(path: Path, panels: dict[str, tuple[np.ndarray, np.ndarray, str]], rects: np.ndarray, vmax: float,
+               label: str, cell: float = 0.5) -> None:
+    """PNG: the mean of a per-estimate error per floor cell, one panel per entry
+    name -> (errors (n,), truth xy (n, 2), panel title)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -250,12 +282,9 @@ def error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: fl
     y0, y1 = rects[:, 2].min(), rects[:, 3].max()
     xe = np.arange(x0, x1 + cell, cell)
     ye = np.arange(y0, y1 + cell, cell)
-    fig, axes = plt.subplots(1, len(scored), figsize=(4.2 * len(scored), 5.2), squeeze=False)
-    vmax = 0.4
-    for ax, (name, s) in zip(axes[0], scored.items()):
-        ok = np.isfinite(s.est_xy[..., 0]) & np.isfinite(s.truth_xy[..., 0])
-        e = np.linalg.norm(s.est_xy - s.truth_xy, axis=-1)[ok]
-        xy = s.truth_xy[ok]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 5.2), squeeze=False)
+    im = None
+    for ax, (name, (e, xy, title)) in zip(axes[0], panels.items()):
         tot, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], [xe, ye], weights=e)
         cnt, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], [xe, ye])
         with np.errstate(invalid="ignore"):
@@ -264,13 +293,37 @@ def error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: fl
         for r in rects:
             ax.add_patch(Rectangle((r[0], r[2]), r[1] - r[0], r[3] - r[2], fill=False, lw=0.8, ec="k"))
         ax.set_aspect("equal")
-        ax.set_title(f"{name}: MAE {e.mean():.3f} m" if e.size else name)
+        ax.set_title(title if e.size else name, fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
-    fig.colorbar(im, ax=axes[0].tolist(), label="mean position error (m)", shrink=0.8)
+    if im is not None:
+        fig.colorbar(im, ax=axes[0].tolist(), label=label, shrink=0.8)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: float = 0.5) -> None:
+    """PNG: mean position error per floor cell, one panel per method (like the paper's heatmaps)."""
+    panels = {}
+    for name, s in scored.items():
+        e, xy = _pos_errors(s)
+        panels[name] = (e, xy, f"{name}: MAE {e.mean():.3f} m" if e.size else name)
+    _floor_map(path, panels, rects, 0.4, "mean position error (m)", cell)
+
+
+def yaw_error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: float = 0.5) -> None:
+    """PNG: mean absolute yaw error per floor cell (the paper's Fig. 6), one panel per method that
+    estimates a yaw (ground_plane has none)."""
+    panels = {}
+    for name, s in scored.items():
+        if not s.yaw_scored:
+            continue
+        e, xy = yaw_errors(s)
+        title = f"{name}: yaw MAE {e.mean():.1f}, RMSE {np.sqrt(np.mean(e**2)):.1f} deg" if e.size else name
+        panels[name] = (e, xy, title)
+    if panels:
+        _floor_map(path, panels, rects, 30.0, "mean absolute yaw error (deg)", cell)
 
 
 def coop_hook():
@@ -282,32 +335,66 @@ def coop_hook():
     return getattr(mod, "coop_rows", None)
 
 
-def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = False) -> BenchData:
+def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = False, noise=None,
+               scenario: str = "walkers") -> BenchData:
+    """The bench's world: a recorded motion, or the built-in `scenario`: "walkers" (SCENARIOS) or
+    "not_walking" (NOT_WALKING: people standing and talking, turning on the spot, bending, stepping
+    sideways, `sim.non_walkers`)."""
     if motion is not None:
-        return simulate(site, _truth_from_motion(motion), seed, motion.stem)
+        return simulate(site, _truth_from_motion(motion), seed, motion.stem, noise)
     parts = []
+    if scenario == "not_walking":
+        from sim.non_walkers import record_non_walkers
+
+        for n, dur, off in NOT_WALKING:
+            dur = min(dur, 6.0) if quick else dur
+            rec = record_non_walkers(n, dur, 1.0 / RATE_HZ, seed=seed * 100 + off)
+            parts.append(simulate(site, rec, seed * 100 + off + 7, f"still{n}", noise))
+        return concat(parts)
     for n, dur, off in SCENARIOS:
         dur = min(dur, 6.0) if quick else dur
         rec = record_walk(n, dur, 1.0 / RATE_HZ, seed=seed * 100 + off)
-        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}"))
+        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}", noise))
     return concat(parts)
 
 
 def run(site_path: Path, motion: Path | None, seed: int, out: Path | None, quick: bool = False,
-        log=print) -> list[dict]:
+        log=print, detector_noise: list[str] | None = None, scenarios: tuple[str, ...] = ("walkers",)) -> list[dict]:
+    """The table. detector_noise: levels of `bench.detector_mismatch` (rows tagged "detector_noise"),
+    None: the reference detector only (untagged); scenarios: built-in worlds (rows tagged "scenario",
+    the first one's files written to `out`, the others' to `out/<scenario>/`)."""
+    from bench.detector_mismatch import mismatched_noise
+
     site = load_site(site_path)
-    t0 = time.perf_counter()
-    data = build_data(site, motion, seed, quick)
-    log(f"simulated {len(data.t)} frames x {len(data.nodes)} nodes in {time.perf_counter() - t0:.1f} s")
-    scored = score_all(data)
-    rows = [table_row(m, s) for m, s in scored.items()]
-    hook = coop_hook()
-    if hook is not None:
-        rows.extend(hook(data, out))
-    if out is not None:
-        for m, s in scored.items():
-            write_npz(out, m, s, data.nodes)
-        error_map(out / "perception_error_map.png", scored, hallway_rects(site.hallway))
+    rows = []
+    for level in (detector_noise or [None]):
+        noise = None if level is None else mismatched_noise(site.perception.sim_noise, level)
+        for si, scen in enumerate((motion.stem,) if motion is not None else scenarios):
+            t0 = time.perf_counter()
+            data = build_data(site, motion, seed, quick, noise, scen)
+            tag = {"scenario": scen} | ({} if level is None else {"detector_noise": level})
+            log(f"{tag}: simulated {len(data.t)} frames x {len(data.nodes)} nodes in {time.perf_counter() - t0:.1f} s")
+            where = None
+            if out is not None and level in (None, (detector_noise or [None])[0]):
+                where = out if si == 0 else out / scen
+            scored = score_all(data)
+            part = [table_row(m, s) for m, s in scored.items()]
+            hook = coop_hook()
+            if hook is not None:
+                part.extend(hook(data, where))
+            rows.extend({**r, **tag} for r in part)
+            if where is not None:
+                for m, s in scored.items():
+                    write_npz(where, m, s, data.nodes)
+                maps = dict(scored)
+                for r in part[len(scored):]:  # the cooperative rows' files, written by the hook
+                    f = where / f"{r['method']}.npz"
+                    if f.is_file():
+                        z = np.load(f)
+                        maps[r["method"]] = Scored(z["t"], z["node"], z["truth_xy"], z["truth_yaw"], z["est_xy"],
+                                                   z["est_yaw"], z["est_joints"])
+                error_map(where / "perception_error_map.png", maps, hallway_rects(site.hallway))
+                yaw_error_map(where / "perception_yaw_error_map.png", maps, hallway_rects(site.hallway))
     return rows
 
 
@@ -319,9 +406,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="folder for <method>.npz and the error-map PNG")
     ap.add_argument("--site", type=Path, default=DEFAULT_SITE, help="site config (default deploy/site.toml)")
     ap.add_argument("--quick", action="store_true", help="short scenarios (checking only)")
+    ap.add_argument("--detector-noise", default=None, metavar="LEVELS",
+                    help="mismatched detector: comma-separated levels, a scale of the reference noise (e.g. 1,2) "
+                         "or 'heavy' (bench.detector_mismatch); the estimator keeps the deployed model")
+    ap.add_argument("--scenario", default="walkers,not_walking",
+                    help="built-in worlds, comma separated: walkers, not_walking (default both)")
     args = ap.parse_args(argv)
     try:
-        rows = run(args.site, args.motion, args.seed, args.out, args.quick, log=lambda s: print(s, file=sys.stderr))
+        from bench.detector_mismatch import parse_levels
+
+        levels = parse_levels(args.detector_noise) if args.detector_noise is not None else None
+        scen = tuple(x.strip() for x in args.scenario.split(",") if x.strip())
+        bad = [x for x in scen if x not in ("walkers", "not_walking")]
+        if bad or not scen:
+            raise ValueError(f"--scenario: unknown {', '.join(bad) or '(none)'}; use walkers and/or not_walking")
+        rows = run(args.site, args.motion, args.seed, args.out, args.quick, log=lambda s: print(s, file=sys.stderr),
+                   detector_noise=levels, scenarios=scen)
     except (ValueError, OSError) as exc:
         print(f"bench perception: {exc}", file=sys.stderr)
         return 2

@@ -3,8 +3,10 @@
 Rows ``{"component", "case", "ms_p50", "ms_p99", "reference",
 "reference_ms_p50"}`` gathered from the ``bench.timing_<component>`` modules,
 each exposing ``rows(quick=False) -> list[dict]``: the pose MLE and one edge
-frame (edge node), fusion + tracking (central layer) and one MPC step
-(planner), each against a reference measured in the same run where one exists.
+frame (edge node), fusion + tracking (central layer), one MPC step (planner) and the
+whole cycle (one node frame's perception + fusion + tracking + one planner step,
+at 2, 4 and 6 people: the paper's per-cycle figure), each against a reference
+measured in the same run where one exists.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ SOURCES: dict[str, str] = {
     "edge": "bench.timing_edge",
     "fusion": "bench.timing_fusion",
     "mpc": "bench.timing_mpc",
+    "cycle": "bench.timing_cycle",
 }
 
 
