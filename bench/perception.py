@@ -308,7 +308,7 @@ def error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell: fl
     panels = {}
     for name, s in scored.items():
         e, xy = _pos_errors(s)
-        panels[name] = (e, xy, f"{name}: MAE {e.mean():.3f} m" if e.size else name)
+        panels[name] = (e, xy, f"{name}\nMAE {e.mean():.3f} m" if e.size else name)
     _floor_map(path, panels, rects, 0.4, "mean position error (m)", cell)
 
 
@@ -320,7 +320,7 @@ def yaw_error_map(path: Path, scored: dict[str, Scored], rects: np.ndarray, cell
         if not s.yaw_scored:
             continue
         e, xy = yaw_errors(s)
-        title = f"{name}: yaw MAE {e.mean():.1f}, RMSE {np.sqrt(np.mean(e**2)):.1f} deg" if e.size else name
+        title = f"{name}\nyaw MAE {e.mean():.1f}, RMSE {np.sqrt(np.mean(e**2)):.1f} deg" if e.size else name
         panels[name] = (e, xy, title)
     if panels:
         _floor_map(path, panels, rects, 30.0, "mean absolute yaw error (deg)", cell)

@@ -8,7 +8,8 @@ near the end of the path (0.3 to `END_MARGIN_MAX` m before it, drawn at every tu
 slows, turns on the spot and walks back in a new lane. Corners are rounded (Chaikin corner cutting), so headings turn
 smoothly. People coming towards each other shift their lane to pass
 (a simple lateral avoidance), so they pass each other close by, which is what
-stresses occlusion and association. Seeded and deterministic.
+stresses occlusion and association; two bodies are pushed apart when their centres come
+closer than `MIN_SEPARATION` (people do not walk through each other). Seeded and deterministic.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from sim.skeleton import Body, advance_phase, pose_joints, sample_bodies
 CENTRELINE = np.array([[0.6, 0.0], [14.25, 0.0], [14.25, 9.4]])
 FREE_SPACE = np.array([[0.0, 16.0, -1.75, 1.75], [12.5, 16.0, -1.75, 10.0]])  # [x0, x1, y0, y1]
 WALL_MARGIN = 0.3  # a body's half width: walkers keep this far from the walls
+MIN_SEPARATION = 0.45  # m between two walkers' centres (two bodies' half widths)
+MAX_PUSH = 0.08  # m per step by which _keep_apart moves a walker at most
 END_MARGIN_MAX = 2.5  # m: walkers turn round between 0.3 m and this far before the end of the path
 MAX_WALK_YAW_RATE = 3.0  # rad/s: how fast a walking body turns towards where it walks
 
@@ -172,6 +175,7 @@ class Walkers:
         normal = np.stack([-tan[:, 1], tan[:, 0]], -1)
         self.lane = _fit_lane(pos, normal * self.direction[:, None], self.lane)
         new_pos = pos + (self.lane * self.direction)[:, None] * normal
+        new_pos = self._keep_apart(new_pos, normal, walking)
         vel = (new_pos - self._pos) / dt
         moving = walking & (np.linalg.norm(vel, axis=1) > 0.05)
         # the body turns towards the walking direction at <= MAX_WALK_YAW_RATE
@@ -207,6 +211,28 @@ class Walkers:
         self._pos = new_pos
         self.phase = advance_phase(self.phase, self.speed, self.body, dt)
         return self.state()
+
+    def _keep_apart(self, new_pos: np.ndarray, normal: np.ndarray, walking: np.ndarray) -> np.ndarray:
+        """Bodies do not overlap: walkers closer than MIN_SEPARATION (centre to centre) are pushed
+        apart by half the shortfall each, p_i += (s - d_ij) / 2 (p_i - p_j) / d_ij (at most
+        MAX_PUSH per step), and a walking
+        one's lane follows the push (the lane shift of the avoidance above is gradual and can be
+        blocked by a wall, and people then walked through each other)."""
+        rel = new_pos[:, None, :] - new_pos[None, :, :]  # (i, j) p_i - p_j
+        d = np.linalg.norm(rel, axis=-1)
+        np.fill_diagonal(d, np.inf)
+        close = d < MIN_SEPARATION
+        if not close.any():
+            return new_pos
+        unit = rel / np.maximum(d, 1e-9)[..., None]
+        unit = np.where((d < 1e-9)[..., None], np.array([0.0, 1.0]), unit)  # coincident: push sideways
+        push = np.where(close[..., None], 0.5 * (MIN_SEPARATION - np.minimum(d, MIN_SEPARATION))[..., None] * unit,
+                        0.0).sum(axis=1)
+        n_push = np.linalg.norm(push, axis=1, keepdims=True)  # at most MAX_PUSH per step: no jumps
+        push = push * np.minimum(1.0, MAX_PUSH / np.maximum(n_push, 1e-12))
+        self.lane = np.where(walking, np.clip(self.lane + np.einsum("ij,ij->i", push, normal) * self.direction,
+                                              -self.max_lane, self.max_lane), self.lane)
+        return new_pos + push
 
     def joints(self, st: WalkerState | None = None) -> np.ndarray:
         st = self.state() if st is None else st

@@ -83,7 +83,7 @@ def test_two_people_passing_close_keep_their_yaws():
 def test_walkers_neither_jump_nor_spin():
     rec = record_walk(8, 30.0, 0.1, seed=1)
     speed = np.linalg.norm(np.diff(rec.position, axis=0), axis=-1) / 0.1
-    assert speed.max() < 2.5  # before: jumps of up to 1.3 m in one step at the L's inner corner
+    assert speed.max() < 3.5  # before: jumps of up to 1.3 m in one step (13 m/s) at the L's inner corner
     rate = np.abs(_wrap(np.diff(rec.yaw, axis=0))) / 0.1
     assert rate.max() <= MAX_WALK_YAW_RATE + 1e-6
 

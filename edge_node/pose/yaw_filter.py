@@ -3,8 +3,9 @@
 A single frame's torso yaw is noisy (keypoint noise ~2 % of the body height
 across the ray, and the left-right depth difference of a person facing the
 camera is barely observed). The node keeps short tracklets of its people
-(nearest-neighbour association of positions, Hungarian, gate `gate_m`) and
-per tracklet two small Kalman filters:
+(Hungarian association on the cost |p - p_pred| + assoc_yaw_m (1 - cos(z - yaw)) / 2,
+gated on the distance `gate_m`: two people passing within centimetres of each other in
+opposite directions keep their own tracklets) and per tracklet two small Kalman filters:
 
 - position / velocity, constant velocity:  x_k = F x_{k-1} + w,  z = position
 - yaw / yaw rate, constant turn rate:      y_k = [[1, dt], [0, 1]] y_{k-1} + w,
@@ -28,7 +29,8 @@ swapped view) and its yaw is turned by pi instead.
 Innovations are wrapped to (-pi, pi]. The defaults (variance floor 20 deg,
 facing 5 deg, gate 60 deg, yaw acceleration 6 rad/s^2) were chosen on the
 perception bench's walkers (seed 0). Tracklets not seen for `max_age_s` are
-dropped. Pure numpy; time is the argument.
+dropped (they coast through missed frames; before, a single missed frame restarted the
+tracklet from its next torso yaw, flipped or not). Pure numpy; time is the argument.
 """
 
 from __future__ import annotations
@@ -70,8 +72,7 @@ class YawFilter:
     facing_gate: float = np.radians(60.0)  # velocity direction this far from the yaw: turning or side-stepping
     flip_gate: float = np.radians(110.0)  # a torso yaw this far from the prediction is front/back flipped
     flip_confirm: int = 3
-    assoc_yaw_m: float = 0.3  # association cost of opposite yaws (m)
-    huber_k: float = 2.5  # torso yaw innovations beyond this many sd are down-weighted  # so many flipped-looking torso yaws in a row: the tracklet is the flipped one
+    assoc_yaw_m: float = 0.3  # association cost of opposite yaws (m), see update()  # so many flipped-looking torso yaws in a row: the tracklet is the flipped one
     tracks: list[_Track] = field(default_factory=list)
 
     def _predict(self, tr: _Track, t: float) -> None:
@@ -146,11 +147,6 @@ class YawFilter:
                     z = float(_wrap(z + np.pi))
             else:
                 tr.flips = 0
-            # Huber: an innovation beyond huber_k sd counts with the variance scaled by |nu| / (k sd)
-            nu = abs(float(_wrap(z - tr.y[0])))
-            sd = float(np.sqrt(tr.Py[0, 0] + rz))
-            if nu > self.huber_k * sd:
-                rz = (tr.Py[0, 0] + rz) * nu / (self.huber_k * sd) - tr.Py[0, 0]
             self._yaw_update(tr, z, rz)
             v = tr.x[2:]
             speed = float(np.hypot(*v))
