@@ -230,3 +230,21 @@ def test_whole_cycle_timing_rows():
         assert 0 < r["perception_ms_p50"] < r["ms_p99"] and 0 < r["planner_ms_p50"] < r["ms_p99"]
         assert r["ms_p50"] >= r["perception_ms_p50"]
         assert r["humans_p50"] >= 1  # the planner is handed the tracked people
+
+
+def test_pareto_scales_only_the_methods_field_weight(tmp_path):
+    from bench.pareto import main, weighted
+    from bench.planner import PlanningSetup
+
+    setup = PlanningSetup.from_site()
+    s, w = weighted(setup, "proposed", 2.0)
+    assert w == s.mpc.ps_weight == 2.0 * setup.mpc.ps_weight and s.baselines == setup.baselines
+    s, w = weighted(setup, "mpc_pf", 0.5)
+    assert w == s.baselines.pf.weight == 0.5 * setup.baselines.pf.weight and s.mpc == setup.mpc
+    assert main(["--factors", "1,-2", "--json", str(tmp_path / "x.json")]) == 2
+    out = tmp_path / "pareto.json"
+    assert main(["--humans", "2", "--runs", "1", "--factors", "1", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["method"], r["factor"]) for r in rows] == [("proposed", 1.0), ("mpc_pf", 1.0)]
+    assert all(r["successes"] == 1 and r["collisions"] == 0 for r in rows)
+    assert out.with_suffix(".png").stat().st_size > 10_000
