@@ -213,11 +213,8 @@ def score_estimates(data: BenchData, estimates, yaw_scored: bool = True) -> Scor
 
 
 def table_row(method: str, s: Scored) -> dict:
-    ok = np.isfinite(s.est_xy[..., 0]) & np.isfinite(s.truth_xy[..., 0])
-    e = np.linalg.norm(s.est_xy - s.truth_xy, axis=-1)[ok]
-    yok = ok & np.isfinite(s.est_yaw) & np.isfinite(s.truth_yaw)
-    ye = np.degrees(np.abs(np.angle(np.exp(1j * (s.est_yaw - s.truth_yaw)))))[yok]
-    present = np.isfinite(s.truth_xy[..., 0])
+    e, _ = _pos_errors(s)
+    ye, _ = yaw_errors(s)
     row = {
         "method": method,
         "pos_mae_m": float(e.mean()) if e.size else float("nan"),
@@ -228,7 +225,6 @@ def table_row(method: str, s: Scored) -> dict:
         "false_positives": int(s.false_positives),
         "pos_p95_m": float(np.percentile(e, 95)) if e.size else float("nan"),
     }
-    del present
     return row
 
 
