@@ -71,8 +71,8 @@ class YawFilter:
     facing_var: float = np.radians(5.0) ** 2
     facing_gate: float = np.radians(60.0)  # velocity direction this far from the yaw: turning or side-stepping
     flip_gate: float = np.radians(110.0)  # a torso yaw this far from the prediction is front/back flipped
-    flip_confirm: int = 3
-    assoc_yaw_m: float = 0.3  # association cost of opposite yaws (m), see update()  # so many flipped-looking torso yaws in a row: the tracklet is the flipped one
+    flip_confirm: int = 3  # so many flipped-looking torso yaws in a row: the tracklet is the flipped one
+    assoc_yaw_m: float = 0.3  # association cost of opposite yaws (m), see update()
     tracks: list[_Track] = field(default_factory=list)
 
     def _predict(self, tr: _Track, t: float) -> None:
