@@ -10,13 +10,11 @@ __all__ = ["PERSON", "ROBOT", "Detections2D", "KeypointDetector", "make_detector
 
 
 def make_detector(cfg: DetectorConfig, camera: CameraConfig, noise: SimNoiseConfig, seed: int = 0) -> KeypointDetector:
-    """The configured backend for one camera ('sim' or 'torchscript')."""
+    """The configured backend for one camera ('sim', 'torchscript' or 'onnx')."""
     if cfg.backend == "sim":
         from edge_node.detectors.sim import SimDetector
 
         return SimDetector(camera, noise, seed)
-    from edge_node.detectors.yolo_pose import TorchScriptPoseDetector
+    from edge_node.detectors.yolo_pose import load_pose_detector
 
-    return TorchScriptPoseDetector(cfg.model_path, input_size=cfg.input_size, conf_threshold=cfg.conf_threshold,
-                                   iou_threshold=cfg.iou_threshold, keypoint_threshold=cfg.keypoint_threshold,
-                                   robot_class=cfg.robot_class, camera_id=camera.id)
+    return load_pose_detector(cfg, camera.id)

@@ -1,16 +1,28 @@
-"""TorchScript YOLO-pose backend (Ultralytics-style export), torch imported lazily.
+"""YOLO-pose backends (Ultralytics pose-export layout): TorchScript and ONNX Runtime.
+
+The export a node expects (what `yolo export model=yolo11n-pose.pt format=torchscript`
+or `format=onnx` writes, and what the tests build from tiny models):
+
+- one input, float32 (1, 3, S, S): RGB, values in [0, 1], S = `detector.input_size`
+  (a multiple of 32; a fixed-size export must match it);
+- first output (1, 4 + nc + 17 * 3, N), N anchors (8400 at S = 640): per anchor
+  [cx, cy, w, h] in letterbox pixels, nc class scores (class 0 person; class 1
+  robot for our bed-trained export), then 17 x (x, y, confidence) COCO-17
+  keypoints in letterbox pixels, confidences already sigmoid-ed (as the
+  Ultralytics export does). Extra outputs are ignored. nc is read from the row
+  count (56 -> 1, 57 -> 2) unless `detector.robot_class` says it.
+
+Decoding:
 
     image (H, W, 3) uint8 BGR
       -> letterbox to S x S (scale r = min(S / H, S / W), centred padding, value 114)
       -> RGB float32 / 255, (1, 3, S, S)
-      -> model -> head (1, 4 + nc + 17 * 3, N): per anchor [cx, cy, w, h] (letterbox px),
-         nc class scores (class 0 person, class 1 robot when configured), then 17 x
-         (x, y, confidence) keypoints (letterbox px; confidences already sigmoid-ed, as
-         the Ultralytics export does)
+      -> model -> head (1, 4 + nc + 51, N)
       -> keep anchors with best class score >= conf_threshold
       -> non-maximum suppression per class (greedy, IoU > iou_threshold suppressed)
       -> unscale: p_orig = (p_letterbox - pad) / r, clipped to the image
 Keypoints with confidence < keypoint_threshold are invalid. Robots get no keypoints.
+torch and onnxruntime are imported lazily (only the backend in use).
 """
 
 from __future__ import annotations
@@ -104,40 +116,127 @@ def decode_head(
     )
 
 
-class TorchScriptPoseDetector:
-    """KeypointDetector running a TorchScript YOLO-pose export on BGR images."""
+def head_classes(rows: int, robot_class: bool | None) -> int:
+    """Number of classes nc of a head with `rows` = 4 + nc + 51 rows (checked against robot_class)."""
+    nc = rows - 4 - 17 * 3
+    if nc not in (1, 2):
+        raise ValueError(f"YOLO-pose head has {rows} rows; expected 56 (person) or 57 (person, robot) "
+                         f"= 4 box + nc classes + 17*3 keypoints")
+    if robot_class is not None and nc != (2 if robot_class else 1):
+        raise ValueError(f"detector.robot_class = {str(robot_class).lower()} but the model's head has {rows} rows "
+                         f"= {nc} class(es); set robot_class = {str(nc == 2).lower()} or leave it unset")
+    return nc
+
+
+def preprocess(img: np.ndarray, size: int) -> tuple[np.ndarray, float, tuple[float, float]]:
+    """BGR (H, W, 3) uint8 -> (input (1, 3, S, S) float32 RGB in [0, 1], r, pad)."""
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"expected a (H, W, 3) uint8 BGR image, got {img.shape} {img.dtype}")
+    boxed, r, pad = letterbox(img, size)
+    x = np.ascontiguousarray(boxed[..., ::-1].transpose(2, 0, 1), dtype=np.float32)[None] / np.float32(255.0)
+    return x, r, pad
+
+
+class _YoloPose:
+    """Shared decode of both runtimes; subclasses set `_run(x) -> head ndarray`."""
 
     def __init__(self, model_path: str | Path, *, input_size: int = 640, conf_threshold: float = 0.25,
-                 iou_threshold: float = 0.5, keypoint_threshold: float = 0.3, robot_class: bool = True,
-                 camera_id: str = "", device: str = "cpu") -> None:
-        try:
-            import torch
-        except ImportError as exc:  # pragma: no cover - depends on the install
-            raise ImportError("the torchscript detector needs torch: pip install 'sap-cope[torch]'") from exc
+                 iou_threshold: float = 0.5, keypoint_threshold: float = 0.3, robot_class: bool | None = None,
+                 camera_id: str = "", device: str = "cpu", threads: int = 0) -> None:
         path = Path(model_path)
         if not path.is_file():
-            raise FileNotFoundError(f"TorchScript model {path} does not exist (perception.detector.model_path)")
-        self._torch = torch
-        self.model = torch.jit.load(str(path), map_location=device).eval()
-        self.device = device
+            raise FileNotFoundError(f"{self.KIND} model {path} does not exist (perception.detector.model_path)")
+        self.path = path
         self.size = input_size
         self.conf = conf_threshold
         self.iou = iou_threshold
         self.kth = keypoint_threshold
-        self.n_classes = 2 if robot_class else 1
+        self.robot_class = robot_class
+        self.n_classes = None if robot_class is None else (2 if robot_class else 1)
         self.camera_id = camera_id
+        self.device = device
+        self.threads = threads
+
+    def infer(self, x: np.ndarray) -> np.ndarray:
+        """Raw head (1, 4 + nc + 51, N) float for the input x (1, 3, S, S)."""
+        head = self._run(x)
+        if self.n_classes is None or head.shape[-2] != 4 + self.n_classes + 51:
+            self.n_classes = head_classes(int(head.shape[-2]), self.robot_class)
+        return head
 
     def detect(self, image_or_frame: np.ndarray, stamp: float) -> Detections2D:
         img = np.asarray(image_or_frame)
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            raise ValueError(f"expected a (H, W, 3) uint8 BGR image, got {img.shape} {img.dtype}")
-        boxed, r, pad = letterbox(img, self.size)
-        x = np.ascontiguousarray(boxed[..., ::-1].transpose(2, 0, 1), dtype=np.float32)[None] / 255.0
+        x, r, pad = preprocess(img, self.size)
+        head = self.infer(x)
+        return decode_head(head, self.n_classes, self.conf, self.iou, self.kth, r, pad,
+                           (img.shape[1], img.shape[0]), self.camera_id, stamp)
+
+
+class TorchScriptPoseDetector(_YoloPose):
+    """KeypointDetector running a TorchScript YOLO-pose export (torch.jit.load) on BGR images."""
+
+    KIND = "TorchScript"
+
+    def __init__(self, model_path: str | Path, **kw) -> None:
+        super().__init__(model_path, **kw)
+        try:
+            import torch
+        except ImportError as exc:  # pragma: no cover - depends on the install
+            raise ImportError("the torchscript detector needs torch: pip install 'sap-cope[torch]'") from exc
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise RuntimeError(f"detector.device = {self.device!r} but torch sees no CUDA device")
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        self._torch = torch
+        try:
+            self.model = torch.jit.load(str(self.path), map_location=self.device).eval()
+        except RuntimeError as exc:
+            raise ValueError(f"{self.path} is not a loadable TorchScript model: {str(exc).splitlines()[0]}") from None
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
         torch = self._torch
         with torch.inference_mode():
             out = self.model(torch.from_numpy(x).to(self.device))
         if isinstance(out, (list, tuple)):
             out = out[0]
-        head = out.detach().cpu().numpy()
-        return decode_head(head, self.n_classes, self.conf, self.iou, self.kth, r, pad,
-                           (img.shape[1], img.shape[0]), self.camera_id, stamp)
+        return out.detach().cpu().numpy()
+
+
+class OnnxPoseDetector(_YoloPose):
+    """KeypointDetector running an ONNX YOLO-pose export with ONNX Runtime on BGR images."""
+
+    KIND = "ONNX"
+
+    def __init__(self, model_path: str | Path, **kw) -> None:
+        super().__init__(model_path, **kw)
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:  # pragma: no cover - depends on the install
+            raise ImportError("the onnx detector needs onnxruntime: pip install 'sap-cope[onnx]'") from exc
+        providers = ["CPUExecutionProvider"]
+        if self.device.startswith("cuda"):
+            if "CUDAExecutionProvider" not in ort.get_available_providers():
+                raise RuntimeError(f"detector.device = {self.device!r} but this onnxruntime has no CUDA provider "
+                                   f"(it has {ort.get_available_providers()}); install onnxruntime-gpu")
+            dev = int(self.device.partition(":")[2] or 0)
+            providers = [("CUDAExecutionProvider", {"device_id": dev}), "CPUExecutionProvider"]
+        opts = ort.SessionOptions()
+        if self.threads:
+            opts.intra_op_num_threads = self.threads
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=providers)
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own untyped errors
+            raise ValueError(f"{self.path} is not a loadable ONNX model: {str(exc).splitlines()[0]}") from None
+        self.input_name = self.session.get_inputs()[0].name
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(self.session.run(None, {self.input_name: x})[0])
+
+
+def load_pose_detector(cfg, camera_id: str = ""):
+    """The configured real backend (cfg: DetectorConfig with backend 'torchscript' or 'onnx')."""
+    cls = {"torchscript": TorchScriptPoseDetector, "onnx": OnnxPoseDetector}[cfg.backend]
+    return cls(cfg.model_path, input_size=cfg.input_size, conf_threshold=cfg.conf_threshold,
+               iou_threshold=cfg.iou_threshold, keypoint_threshold=cfg.keypoint_threshold,
+               robot_class=cfg.robot_class, camera_id=camera_id, device=cfg.device, threads=cfg.threads)

@@ -8,6 +8,7 @@ missed people, occasional false people.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -17,24 +18,61 @@ from schemas.config.base import Section
 
 
 class DetectorConfig(Section):
-    """Which keypoint detector backend runs on the node."""
+    """Which keypoint detector backend runs on the node.
 
-    backend: Literal["sim", "torchscript"] = Field(
-        "sim", description="'sim': simulated detector on world truth; 'torchscript': YOLO-pose export"
+    The real backends take a YOLO-pose export with the Ultralytics head layout
+    (documented in `edge_node.detectors.yolo_pose`): input (1, 3, S, S) RGB in
+    [0, 1], output (1, 4 + nc + 17*3, N). A stock COCO pose export has nc = 1
+    (person); our bed-trained export has nc = 2 (person, robot). `robot_class`
+    unset reads nc from the head's row count (56 -> 1, 57 -> 2).
+    """
+
+    backend: Literal["sim", "torchscript", "onnx"] = Field(
+        "sim", description="'sim': simulated detector on world truth; 'torchscript' / 'onnx': YOLO-pose export "
+        "run by torch / ONNX Runtime"
     )
-    model_path: Path | None = Field(None, description="TorchScript YOLO-pose file (backend 'torchscript')")
+    model_path: Path | None = Field(
+        None, description="the export (.torchscript / .onnx); relative to the site file's folder"
+    )
+    device: str = Field("cpu", description="where the model runs: 'cpu', 'cuda' or 'cuda:N'")
+    threads: int = Field(0, ge=0, le=256, description="CPU threads of the runtime (0: the runtime's default)")
     input_size: int = Field(640, ge=32, le=4096, description="letterbox square input size (px), multiple of 32")
     conf_threshold: float = Field(0.25, ge=0, le=1, description="minimum box confidence")
     iou_threshold: float = Field(0.5, gt=0, le=1, description="NMS IoU threshold")
     keypoint_threshold: float = Field(0.3, ge=0, le=1, description="keypoints below this score are invalid")
-    robot_class: bool = Field(True, description="the model has a second class 'robot' after 'person'")
+    robot_class: bool | None = Field(
+        None, description="the model has a second class 'robot' after 'person' (unset: read from the head)"
+    )
 
     @model_validator(mode="after")
     def _model_path_needed(self) -> "DetectorConfig":
-        if self.backend == "torchscript" and self.model_path is None:
-            raise ValueError("detector.backend = 'torchscript' needs detector.model_path (a TorchScript .pt file)")
+        if self.backend != "sim" and self.model_path is None:
+            raise ValueError(f"detector.backend = {self.backend!r} needs detector.model_path (the exported model file)")
         if self.input_size % 32:
             raise ValueError(f"detector.input_size={self.input_size} must be a multiple of 32")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ValueError(f"detector.device = {self.device!r} must be 'cpu', 'cuda' or 'cuda:N'")
+        return self
+
+
+class CaptureConfig(Section):
+    """How a real node reads its cameras (`edge_node.capture`)."""
+
+    grab_thread: bool = Field(
+        True, description="one grab thread per camera keeps only the newest frame (false: read in the node loop, "
+        "which hands over old buffered frames; kept only to measure the difference)"
+    )
+    fail_after_s: float = Field(1.0, gt=0, description="a camera with no new frame for this long is 'failed'")
+    retry_min_s: float = Field(0.25, gt=0, description="first reopen delay of a failed camera (s), doubled each try")
+    retry_max_s: float = Field(2.0, gt=0, description="longest reopen delay (s)")
+    open_timeout_s: float = Field(2.0, gt=0, description="stream open timeout given to OpenCV's FFmpeg backend (s)")
+    read_timeout_s: float = Field(1.0, gt=0, description="stream read timeout given to OpenCV's FFmpeg backend (s)")
+    loop_files: bool = Field(True, description="a video-file source is replayed at its frame rate, looped at the end")
+
+    @model_validator(mode="after")
+    def _retry_order(self) -> "CaptureConfig":
+        if self.retry_min_s > self.retry_max_s:
+            raise ValueError(f"capture.retry_min_s={self.retry_min_s} must not exceed retry_max_s={self.retry_max_s}")
         return self
 
 
@@ -113,6 +151,7 @@ class PerceptionConfig(Section):
     """Everything the edge node's perception pipeline is tuned by."""
 
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    capture: CaptureConfig = Field(default_factory=CaptureConfig)
     sim_noise: SimNoiseConfig = Field(default_factory=SimNoiseConfig)
     backproject: BackprojectConfig = Field(default_factory=BackprojectConfig)
     mle: MLEConfig = Field(default_factory=MLEConfig)

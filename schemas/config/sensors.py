@@ -23,6 +23,7 @@ pitch > 0 tilts the forward axis down.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -67,7 +68,12 @@ class CameraConfig(Section):
     pitch_deg: float = Field(30.0, ge=0, le=90, description="tilt of the optical axis below the horizontal (deg)")
     roll_deg: float = Field(0.0, ge=-45, le=45, description="roll about the optical axis (deg)")
     source: str | None = Field(
-        None, description="real camera: OpenCV device index ('0'), stream URL (rtsp://...) or video file"
+        None, description="real camera: OpenCV device index ('0'), stream URL (rtsp://, http://) or video file "
+        "(a relative file is taken from the site file's folder)"
+    )
+    calibration: Path | None = Field(
+        None, description="OpenCV or ROS camera_info YAML supplying resolution, fx, fy, cx, cy, k1..k3 "
+        "(read at load; see schemas.config.calibration_file)"
     )
 
     @field_validator("resolution")
@@ -145,13 +151,32 @@ class LidarConfig(Section):
     max_range_m: float = Field(30.0, gt=0, description="maximum range (m)")
     rate_hz: float = Field(10.0, gt=0, le=100, description="scan rate (Hz)")
     replay: str | None = Field(None, description="real node: recorded scans (.npz t, counts, points) to replay")
+    live: str | None = Field(
+        None, description="real node: live Velodyne UDP packets, 'udp/HOST:PORT' to bind (e.g. 'udp/0.0.0.0:2368')"
+    )
+    model: str = Field("VLP16", description="live: Velodyne model of velodyne-decoder (VLP16, VLP32C, HDL32E, ...)")
+    max_age_s: float = Field(
+        0.3, gt=0, description="a scan older than this (capture stamp to the camera frame's) is not used"
+    )
 
     @model_validator(mode="after")
     def _check_fov(self) -> "LidarConfig":
         lo, hi = self.vfov_deg
         if not (-90 <= lo <= hi <= 90):
             raise ValueError(f"vfov_deg must be [low, high] with -90 <= low <= high <= 90, got {list(self.vfov_deg)}")
+        if self.replay is not None and self.live is not None:
+            raise ValueError("lidar.replay and lidar.live are exclusive: name one input")
+        if self.live is not None:
+            proto, _, hostport = self.live.partition("/")
+            host, _, port = hostport.rpartition(":")
+            if proto != "udp" or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"lidar.live = {self.live!r} must look like 'udp/0.0.0.0:2368'")
         return self
+
+    def live_address(self) -> tuple[str, int]:
+        """(host, port) of `live` ('udp/HOST:PORT')."""
+        host, _, port = self.live.partition("/")[2].rpartition(":")
+        return host, int(port)
 
     def R_wl(self) -> np.ndarray:
         """Sensor-to-world rotation (3, 3)."""

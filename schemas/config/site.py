@@ -15,6 +15,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from schemas import keys
 from schemas.config.base import Section
+from schemas.config.calibration_file import import_calibration_files, resolve_site_paths
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
@@ -74,14 +75,44 @@ def _format(path: Path | str, exc: ValidationError) -> str:
     return f"{path}: invalid site config:\n  " + "\n  ".join(lines)
 
 
+def _list_item(items: list, part: str, dotted: str, where: str) -> dict[str, Any]:
+    """The table of an array of tables named by index ('0') or id ('isn1'; for
+    cameras also the part after the node, 'left' for 'isn1/left')."""
+    if part.isdigit():
+        if int(part) >= len(items):
+            raise ConfigError(f"override {dotted!r}: {where} has {len(items)} item(s), no index {part}")
+        item = items[int(part)]
+    else:
+        ids = [i.get("id") if isinstance(i, dict) else None for i in items]
+        hits = [i for i, v in zip(items, ids) if isinstance(v, str) and (v == part or v.split("/")[-1] == part)]
+        if len(hits) != 1:
+            raise ConfigError(f"override {dotted!r}: no single item {part!r} in {where} "
+                              f"(ids: {', '.join(map(str, ids))}; or use an index 0..{len(items) - 1})")
+        item = hits[0]
+    if not isinstance(item, dict):
+        raise ConfigError(f"override {dotted!r}: {where}[{part}] is not a table")
+    return item
+
+
 def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """data[a][b]... = value; a part after an array of tables picks an item by
+    index or id (``nodes.isn1.cameras.left.fx`` or ``nodes.0.cameras.1.fx``)."""
     parts = dotted.split(".")
     node = data
-    for part in parts[:-1]:
+    for i, part in enumerate(parts[:-1]):
+        if isinstance(node, list):
+            node = _list_item(node, part, dotted, ".".join(parts[:i]))
+            continue
         child = node.setdefault(part, {})
-        if not isinstance(child, dict):
+        if isinstance(child, list):
+            if not child or not all(isinstance(c, dict) for c in child):
+                raise ConfigError(f"override {dotted!r}: {part!r} is not a table or an array of tables")
+        elif not isinstance(child, dict):
             raise ConfigError(f"override {dotted!r}: {part!r} is not a table")
         node = child
+    if isinstance(node, list):
+        raise ConfigError(f"override {dotted!r}: {parts[-2]!r} is an array of tables; name an item "
+                          f"(index or id) before the key")
     node[parts[-1]] = value
 
 
@@ -109,8 +140,11 @@ def site_from_dict(data: dict[str, Any], *, origin: str = "<dict>") -> SiteConfi
 def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> SiteConfig:
     """Load and validate a site TOML file, then apply ``section.key=value`` overrides.
 
-    Relative file paths in the config (``zenoh.config_file``, model paths)
-    are taken relative to the TOML file's folder.
+    Relative file paths in the config (``zenoh.config_file``,
+    ``perception.detector.model_path``, a camera's ``source`` file and
+    ``calibration``, a LiDAR's ``replay``), also those given by an override,
+    are taken relative to the TOML file's folder; a camera's ``calibration``
+    file (OpenCV or ROS YAML) supplies its intrinsics (`calibration_file`).
     """
     path = Path(path)
     try:
@@ -125,7 +159,6 @@ def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     for override in overrides:
         _set_dotted(data, *parse_override(override))
-    config_file = data.get("zenoh", {}).get("config_file")
-    if isinstance(config_file, str) and not Path(config_file).is_absolute():
-        data["zenoh"]["config_file"] = str((path.parent / config_file).resolve())
+    resolve_site_paths(data, path.parent)
+    import_calibration_files(data, str(path))
     return site_from_dict(data, origin=str(path))
