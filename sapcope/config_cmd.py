@@ -1,5 +1,7 @@
 """`sapcope config check FILE [--set section.key=value ...]`: validate a site
-config and print a short summary. Exits 2 naming every bad key."""
+config, check that every file it names exists and loads (`sapcope.site_files`:
+model, calibration files, video sources, LiDAR replays, Zenoh config and its
+TLS files) and print a short summary. Exits 2 naming every bad key or file."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import argparse
 import math
 
 from schemas.config import SiteConfig, load_site
+from schemas.errors import ConfigError
 
 
 def summary(site: SiteConfig) -> str:
@@ -32,8 +35,19 @@ def main(argv: list[str]) -> int:
     check.add_argument("file")
     check.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a value, e.g. --set mpc.n_p=30 (TOML syntax)")
+    check.add_argument("--no-files", action="store_true", help="validate the keys only; do not open the files it names")
     args = parser.parse_args(argv)
     site = load_site(args.file, args.set)  # ConfigError -> exit 2 via the CLI
     print(summary(site))
+    if not args.no_files:
+        from sapcope.site_files import check_site_files
+
+        checks = check_site_files(site)
+        for c in checks:
+            print(f"  file {c.line()}")
+        bad = [c for c in checks if c.problem]
+        if bad:
+            raise ConfigError(f"{args.file}: {len(bad)} file(s) the site names are missing or do not load:\n  "
+                              + "\n  ".join(c.line() for c in bad))
     print("ok")
     return 0
