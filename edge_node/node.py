@@ -3,9 +3,14 @@
 Sim mode (`perception.detector.backend = "sim"`): subscribes WorldTruth,
 renders the node's cameras (simulated detector) and LiDAR from it, runs the
 pipeline and publishes NodeDetections at `camera_rate_hz`, stamped with the
-capture time of the truth it rendered. Real mode (`"torchscript"`): reads
-each camera's `source` (OpenCV, stamped at capture) and an optional LiDAR
-replay, runs the TorchScript detector, same pipeline.
+capture time of the truth it rendered. Real mode (`"torchscript"` / `"onnx"`):
+one grab thread per camera `source` keeps its newest frame (`edge_node.capture`:
+device, rtsp/http stream or a video file played at its rate), the LiDAR is
+live Velodyne UDP (`lidar.live`) or a looped `.npz` replay, scans older than
+`lidar.max_age_s` are not used; the YOLO-pose detector, same pipeline.
+Health `detail` has one entry per camera ("ok", "starting", "failed: ...")
+and "lidar"; counters add `<camera>.grabbed/dropped/stale/reopens` and
+`lidar.packets/scans/stale`.
 
 Robustness: a camera whose detector or source fails is reported in Health
 (`detail[<camera id>] = "failed: ..."`) and skipped for that frame; stalled
@@ -114,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             truth_sub = bus.subscriber(keys.truth(site.site), WorldTruth)
             get = _sim_input(sensors, truth_sub, cam_status)
         else:
-            get = _real_input(site, node, cam_status)
+            get = _real_input(site, node, cam_status, counters)
         log.info("edge %s up (%s mode, %.1f Hz, cameras %s)", node.id, "sim" if sim_mode else "real",
                  node.camera_rate_hz, [c.id for c in node.cameras])
         # Frames are triggered on a common time grid (multiples of the period
@@ -138,11 +143,13 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as exc:  # noqa: BLE001 - the node must keep running; counted and logged
                 counters["frame_errors"] += 1
                 log.warning("frame failed: %s: %s", type(exc).__name__, exc)
-            bad = [v for v in cam_status.values() if v not in ("ok", "starting")]
+            bad = [v for k, v in cam_status.items() if k != "lidar" and v not in ("ok", "starting")]
             health.tick(status="ok" if not bad else ("failed" if len(bad) == len(cam_status) else "degraded"),
                         counters=counters, detail=dict(cam_status))
             stop.wait(period - time.time() % period)  # the next grid instant; a missed one is skipped
         health.tick(status="ok", counters=counters, detail=dict(cam_status), force=True)
+        if hasattr(get, "close"):
+            get.close()
     log.info("edge %s stopped: %s", node.id, counters)
     return 0
 
@@ -174,40 +181,79 @@ def _sim_input(sensors: _SimSensors, truth_sub, cam_status: dict):
     return get
 
 
-def _real_input(site, node, cam_status: dict):
-    from edge_node.detectors import make_detector
-    from edge_node.sources import CameraSource, LidarReplaySource
+class _RealInput:
+    """Cameras (one grab thread each, `edge_node.capture`) + LiDAR (live Velodyne or replay) -> one frame set.
 
-    sources, detectors = [], []
-    for c in node.cameras:
-        if c.source is None:
-            raise ValueError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
-        sources.append(CameraSource(c.source, c.id))
-        detectors.append(make_detector(site.perception.detector, c, site.perception.sim_noise))
-    lidar = LidarReplaySource(node.lidar.replay, node.lidar) if node.lidar and node.lidar.replay else None
+    Each call takes every camera's newest frame (a camera without a new one is
+    skipped for this frame: 'stale' counted; without any for `fail_after_s`
+    it is 'failed' and reopened with backoff by its thread, the others go on),
+    detects, and pairs the newest LiDAR scan if it is within `lidar.max_age_s`
+    of the newest camera stamp (else none, Health `lidar: stale ...`).
+    """
 
-    def get():
+    def __init__(self, site, node, cam_status: dict, counters: dict) -> None:
+        from edge_node.capture import CameraCapture
+        from edge_node.detectors import make_detector
+        from edge_node.sources import LidarReplaySource
+
+        self.cam_status, self.counters = cam_status, counters
+        self.cams, self.detectors = [], []
+        for c in node.cameras:
+            if c.source is None:
+                raise ValueError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
+            self.detectors.append(make_detector(site.perception.detector, c, site.perception.sim_noise))
+        for c in node.cameras:
+            self.cams.append(CameraCapture(c.source, c.id, site.perception.capture))
+        self.lidar_cfg = node.lidar
+        self.lidar = None
+        if node.lidar is not None and node.lidar.live is not None:
+            from edge_node.lidar.live import VelodyneLiveSource
+
+            self.lidar = VelodyneLiveSource(node.lidar)
+        elif node.lidar is not None and node.lidar.replay is not None:
+            self.lidar = LidarReplaySource(node.lidar.replay, node.lidar, start=time.time(), loop=True)
+        if self.lidar is not None:
+            cam_status["lidar"] = "starting"
+
+    def __call__(self):
+        from edge_node.lidar.live import fresh
+
         dets, stamps = [], []
-        for src, det in zip(sources, detectors):
-            got = src.read()
-            if got is None:
+        for cam, det in zip(self.cams, self.detectors):
+            frame = cam.take()
+            for k, v in cam.counters.items():
+                self.counters[f"{cam.camera_id}.{k}"] = v
+            if frame is None:
                 dets.append(None)
-                cam_status[src.camera_id] = src.status()
+                self.cam_status[cam.camera_id] = cam.health()
                 continue
-            img, stamp = got
             try:
-                dets.append(det.detect(img, stamp))
-                stamps.append(stamp)
-                cam_status[src.camera_id] = "ok"
-            except Exception as exc:  # noqa: BLE001
+                dets.append(det.detect(frame.image, frame.stamp))
+                stamps.append(frame.stamp)
+                self.cam_status[cam.camera_id] = "ok"
+            except Exception as exc:  # noqa: BLE001 - one camera failing must not stop the node
                 dets.append(None)
-                cam_status[src.camera_id] = f"failed: {type(exc).__name__}"
+                self.cam_status[cam.camera_id] = f"failed: {type(exc).__name__}: {exc}"[:200]
         if not stamps:
             return None
-        scan = lidar.latest(max(stamps)) if lidar is not None else None
+        scan = None
+        if self.lidar is not None:
+            scan, why = fresh(self.lidar.latest(max(stamps)), max(stamps), self.lidar_cfg.max_age_s)
+            self.cam_status["lidar"] = why
+            self.counters["lidar.stale"] = self.counters.get("lidar.stale", 0) + (scan is None)
+            for k, v in getattr(self.lidar, "counters", {}).items():
+                self.counters[f"lidar.{k}"] = v
         return dets, scan, int(min(stamps) * 1e9)
 
-    return get
+    def close(self) -> None:
+        for cam in self.cams:
+            cam.close()
+        if hasattr(self.lidar, "close"):
+            self.lidar.close()
+
+
+def _real_input(site, node, cam_status: dict, counters: dict | None = None) -> _RealInput:
+    return _RealInput(site, node, cam_status, {} if counters is None else counters)
 
 
 if __name__ == "__main__":
