@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim.world_node", "Run the simulated world: pedestrians, the bed's plant, WorldTruth."),
     "router": ("sapcope.router", "Run a Zenoh router from Python (the demo's embedded router)."),
     "proxy": ("sapcope.delay_proxy", "Run a userspace TCP delay proxy (latency, jitter, stalls) in front of a router."),
+    "calibrate": ("edge_node.calibration.cli",
+                  "Calibrate a ceiling camera: intrinsics (ChArUco), import OpenCV/ROS YAML, extrinsics (floor markers)."),
     "config": ("sapcope.config_cmd", "Validate a site config and print a summary (`sapcope config check FILE`)."),
     "bench": ("bench.cli", "Run a benchmark: codec, perception, timing, delay, planner."),
 }
