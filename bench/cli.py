@@ -13,6 +13,9 @@ BENCHES: dict[str, tuple[str, str]] = {
     "perception": ("bench.perception", "pose accuracy table on the simulated hallway (paper's pose table)"),
     "timing": ("bench.timing", "compute time of pose MLE, edge frame, fusion+tracking, MPC step"),
     "delay": ("bench.delay", "tracking quality under network delay, baseline vs delay-aware"),
+    "calibration": ("bench.calibration", "synthetic ChArUco + floor-marker calibration of every camera vs the truth"),
+    "capture": ("bench.capture", "age of the frame used: 25 fps loopback stream read at 10 Hz, grab thread vs none"),
+    "detector": ("bench.detector", "YOLO-pose head on CPU: TorchScript vs ONNX Runtime, same tiny model"),
     "planner": ("bench.planner", "the paper's planning table: SFM, MPC+PF and the proposed MPC"),
 }
 

@@ -91,16 +91,22 @@ def _truth_from_motion(path: Path) -> WalkRecording:
     return WalkRecording(m.t, joints, np.where(present[..., None], pos, np.nan), np.where(present, yaw, np.nan), stature)
 
 
-def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "") -> BenchData:
-    """Render rec through every node's sensors and run both pipelines on the same data."""
+def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "",
+             truth_site: SiteConfig | None = None) -> BenchData:
+    """Render rec through every node's sensors and run both pipelines on the same data.
+    With truth_site, the sensors are truth_site's cameras/LiDARs (the real mounting) and the
+    pipelines use site's (e.g. a calibrated site file), matched by node id."""
     rng = np.random.default_rng(seed)
+    true_nodes = {n.id: n for n in (truth_site or site).nodes}
     rects = hallway_rects(site.hallway)
     nodes = [n.id for n in site.nodes]
     frames = {"cam_only": {n: [] for n in nodes}, "cam_lidar": {n: [] for n in nodes}}
     sensors = []
     for node in site.nodes:
-        dets = [SimKeypointDetector(VirtualCamera(c), site.perception.sim_noise, rng) for c in node.cameras]
-        lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
+        true = true_nodes[node.id]
+        dets = [SimKeypointDetector(VirtualCamera(true.camera(c.id)), site.perception.sim_noise, rng)
+                for c in node.cameras]
+        lidar = SimLidar(true.lidar, rects, rng) if true.lidar is not None else None
         pipes = {m: EdgePipeline(node, site.perception, rects) for m in ("cam_only", "cam_lidar")}
         sensors.append((node, pipes, dets, lidar))
     present = np.all(np.isfinite(rec.joints), axis=(2, 3))
@@ -282,22 +288,24 @@ def coop_hook():
     return getattr(mod, "coop_rows", None)
 
 
-def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = False) -> BenchData:
+def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = False,
+               truth_site: SiteConfig | None = None) -> BenchData:
     if motion is not None:
-        return simulate(site, _truth_from_motion(motion), seed, motion.stem)
+        return simulate(site, _truth_from_motion(motion), seed, motion.stem, truth_site)
     parts = []
     for n, dur, off in SCENARIOS:
         dur = min(dur, 6.0) if quick else dur
         rec = record_walk(n, dur, 1.0 / RATE_HZ, seed=seed * 100 + off)
-        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}"))
+        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}", truth_site))
     return concat(parts)
 
 
 def run(site_path: Path, motion: Path | None, seed: int, out: Path | None, quick: bool = False,
-        log=print) -> list[dict]:
+        log=print, truth_site_path: Path | None = None) -> list[dict]:
     site = load_site(site_path)
+    truth_site = load_site(truth_site_path) if truth_site_path is not None else None
     t0 = time.perf_counter()
-    data = build_data(site, motion, seed, quick)
+    data = build_data(site, motion, seed, quick, truth_site)
     log(f"simulated {len(data.t)} frames x {len(data.nodes)} nodes in {time.perf_counter() - t0:.1f} s")
     scored = score_all(data)
     rows = [table_row(m, s) for m, s in scored.items()]
@@ -319,9 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="folder for <method>.npz and the error-map PNG")
     ap.add_argument("--site", type=Path, default=DEFAULT_SITE, help="site config (default deploy/site.toml)")
     ap.add_argument("--quick", action="store_true", help="short scenarios (checking only)")
+    ap.add_argument("--truth-site", type=Path, default=None,
+                    help="simulate the sensors with this site's cameras (the true mounting) while the pipelines use "
+                    "--site's (e.g. a calibrated site file from `sapcope bench calibration`)")
     args = ap.parse_args(argv)
     try:
-        rows = run(args.site, args.motion, args.seed, args.out, args.quick, log=lambda s: print(s, file=sys.stderr))
+        rows = run(args.site, args.motion, args.seed, args.out, args.quick, log=lambda s: print(s, file=sys.stderr),
+                   truth_site_path=args.truth_site)
     except (ValueError, OSError) as exc:
         print(f"bench perception: {exc}", file=sys.stderr)
         return 2

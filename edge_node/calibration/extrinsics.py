@@ -138,30 +138,38 @@ def solve_extrinsics(image: np.ndarray, markers: list[FloorMarker], dictionary: 
     return ExtrinsicResult(-R.T @ t, yaw, pitch, roll, R, t, ids, res, reproj)
 
 
+def free_space_mask(K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int],
+                    rects: np.ndarray, cell_px: int = 4) -> np.ndarray:
+    """(H, W) bool: pixels whose ray meets the floor z = 0 inside a hallway rect [x0, x1, y0, y1]."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(0, w, cell_px) + cell_px / 2, np.arange(0, h, cell_px) + cell_px / 2)
+    px = np.column_stack([u.ravel(), v.ravel()])
+    un = undistort_points(px, K, dist)
+    rays = np.linalg.solve(K, np.column_stack([un, np.ones(len(un))]).T).T @ R  # world directions
+    C = -R.T @ t
+    down = rays[:, 2] < -1e-6
+    s = np.where(down, -C[2] / np.where(down, rays[:, 2], -1.0), 0.0)
+    xy = C[:2] + s[:, None] * rays[:, :2]
+    inside = np.zeros(len(px), bool)
+    for x0, x1, y0, y1 in np.asarray(rects, float).reshape(-1, 4):
+        inside |= (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    small = (inside & down).reshape(u.shape).astype(np.uint8)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+
+
 def overlay(image: np.ndarray, K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray,
-            rects: np.ndarray, markers: list[FloorMarker], text: str = "", step_m: float = 0.05) -> np.ndarray:
-    """The image with the hallway's free space (rects (M, 4) [x0, x1, y0, y1] on z = 0, green), the
-    surveyed marker corners (red) and their outlines projected with the pose (BGR uint8)."""
+            rects: np.ndarray, markers: list[FloorMarker], text: str = "") -> np.ndarray:
+    """The image with the hallway's free space (rects (M, 4) [x0, x1, y0, y1] on z = 0, green tint and
+    outline), the surveyed marker corners (red) and their outlines projected with the pose (BGR uint8)."""
     out = image.copy() if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     rvec, _ = cv2.Rodrigues(R)
-    fill = out.copy()
     h, w = out.shape[:2]
-    for x0, x1, y0, y1 in np.asarray(rects, float).reshape(-1, 4):
-        n = max(2, int(max(x1 - x0, y1 - y0) / step_m))
-        edge = np.concatenate([np.column_stack([np.linspace(x0, x1, n), np.full(n, y0)]),
-                               np.column_stack([np.full(n, x1), np.linspace(y0, y1, n)]),
-                               np.column_stack([np.linspace(x1, x0, n), np.full(n, y1)]),
-                               np.column_stack([np.full(n, x0), np.linspace(y1, y0, n)])])
-        pts = np.column_stack([edge, np.zeros(len(edge))])
-        depth = (pts @ R.T + t)[:, 2]
-        pts = pts[depth > 0.1]
-        if len(pts) < 3:
-            continue
-        px, _ = cv2.projectPoints(pts, rvec, t, K, dist)
-        px = np.clip(px.reshape(-1, 2), -4 * w, 5 * w).astype(np.int32)
-        cv2.fillPoly(fill, [px], (0, 200, 0))
-        cv2.polylines(out, [px], True, (0, 255, 0), 2)
-    out = cv2.addWeighted(fill, 0.3, out, 0.7, 0)
+    mask = free_space_mask(K, dist, R, t, (w, h), rects)
+    tint = out.copy()
+    tint[mask] = (0, 200, 0)
+    out = cv2.addWeighted(tint, 0.3, out, 0.7, 0)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, (0, 255, 0), 2)
     for m in markers:
         px, _ = cv2.projectPoints(m.corners(), rvec, t, K, dist)
         px = px.reshape(-1, 2)
