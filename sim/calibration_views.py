@@ -25,7 +25,9 @@ def _noisy(img: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarra
 
 def board_views(cam: CameraConfig, spec: BoardSpec, n: int, rng: np.random.Generator,
                 noise: float = 2.0, px_per_square: int = 80) -> list[np.ndarray]:
-    """n views (H, W) uint8 of the board at 0.5-1.1 m, tilted up to ~40 deg, spread over the image."""
+    """n views (H, W) uint8 of the board at 0.5-1.1 m, tilted up to ~40 deg, spread over the whole image
+    (views may run over the border: ChArUco corners are identified one by one, and the image corners,
+    where distortion is strongest, must be covered)."""
     K, dist = cam.K(), cam.dist()
     w, h = cam.resolution
     tex = spec.image(px_per_square)
@@ -35,7 +37,7 @@ def board_views(cam: CameraConfig, spec: BoardSpec, n: int, rng: np.random.Gener
     views = []
     while len(views) < n:
         z = rng.uniform(0.5, 1.1)
-        u, v = rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h)
+        u, v = rng.uniform(0.08 * w, 0.92 * w), rng.uniform(0.08 * h, 0.92 * h)
         centre = z * np.linalg.solve(K, [u, v, 1.0])
         rvec = np.array([rng.uniform(-0.7, 0.7), rng.uniform(-0.7, 0.7), rng.uniform(-0.4, 0.4)])
         R, _ = cv2.Rodrigues(rvec)
@@ -43,8 +45,8 @@ def board_views(cam: CameraConfig, spec: BoardSpec, n: int, rng: np.random.Gener
         corners = np.array([[0, 0, 0], [bw, 0, 0], [bw, bh, 0], [0, bh, 0]], float)
         px, _ = cv2.projectPoints(corners, rvec, t, K, dist)
         px = px.reshape(-1, 2)
-        if np.any((R @ corners.T).T[:, 2] + t[2] < 0.2) or px[:, 0].min() < 5 or px[:, 1].min() < 5 \
-                or px[:, 0].max() > w - 5 or px[:, 1].max() > h - 5:
+        inside = (px[:, 0] > 0) & (px[:, 0] < w) & (px[:, 1] > 0) & (px[:, 1] < h)
+        if np.any((R @ corners.T).T[:, 2] + t[2] < 0.2) or inside.sum() < 2:
             continue
         img = render_plane(tex, texel, K, dist, R, t, (w, h), origin_px=(-0.5, -0.5), rays=rays)
         views.append(_noisy(img, rng, noise))

@@ -3,7 +3,7 @@
 A camera table may say ``calibration = "cams/isn1_left.yaml"`` instead of (or
 beside) typing its intrinsics. Two formats are read:
 
-- OpenCV `FileStorage` YAML (first line ``%YAML:1.0``), as written by
+- OpenCV `FileStorage` YAML (``%YAML:1.0`` first, or ``!!opencv-matrix`` values), as written by
   OpenCV's calibration samples and by ``sapcope calibrate intrinsics --yaml``:
   ``camera_matrix`` (3x3 ``!!opencv-matrix``), ``distortion_coefficients``
   (1x5, 1x4, 1x8 ... in OpenCV order k1 k2 p1 p2 [k3 ...]), ``image_width``,
@@ -126,7 +126,8 @@ def read_calibration(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"calibration file {path} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read calibration file {path}: {exc}") from None
-    K, D, size = _read_opencv(path) if text.lstrip().startswith("%YAML:") else _read_ros(path, text)
+    opencv = text.lstrip().startswith("%YAML:") or "!!opencv-matrix" in text
+    K, D, size = _read_opencv(path) if opencv else _read_ros(path, text)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.all(np.isfinite(D)):
         raise ConfigError(f"calibration file {path}: camera_matrix must be a finite 3x3, got shape {K.shape}")
     if D.size < 4 or np.any(D[5:] != 0):
