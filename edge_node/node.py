@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     period = 1.0 / node.camera_rate_hz
     counters = {"frames": 0, "published": 0, "stalled": 0, "frame_errors": 0}
     cam_status = {c.id: "starting" for c in node.cameras}
+    last_kinds: dict[str, str] = {}
     t_end = None if args.duration is None else time.monotonic() + args.duration
 
     with Bus(site.zenoh, site=site.site, process="edge", source=node.id) as bus:
@@ -144,8 +145,11 @@ def main(argv: list[str] | None = None) -> int:
                 counters["frame_errors"] += 1
                 log.warning("frame failed: %s: %s", type(exc).__name__, exc)
             bad = [v for k, v in cam_status.items() if k != "lidar" and v not in ("ok", "starting")]
-            health.tick(status="ok" if not bad else ("failed" if len(bad) == len(cam_status) else "degraded"),
-                        counters=counters, detail=dict(cam_status))
+            kinds = {k: v.split(":")[0] for k, v in cam_status.items()}
+            n_cams = len(node.cameras)
+            health.tick(status="ok" if not bad else ("failed" if len(bad) == n_cams else "degraded"),
+                        counters=counters, detail=dict(cam_status), force=kinds != last_kinds)  # changes at once
+            last_kinds = kinds
             stop.wait(period - time.time() % period)  # the next grid instant; a missed one is skipped
         health.tick(status="ok", counters=counters, detail=dict(cam_status), force=True)
         if hasattr(get, "close"):
