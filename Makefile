@@ -11,7 +11,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test,torch,serial]'
+	$(BIN)/pip install -q -e '.[test,torch,serial,onnx,lidar]'
 	touch $(STAMP)
 
 venv: $(STAMP)
