@@ -4,10 +4,13 @@ A loopback HTTP MJPEG camera (`sim.mjpeg_server`, each frame carrying its
 send time in the image) streams at `--fps` (25); a 10 Hz loop (`--rate`)
 takes a frame with `edge_node.capture.CameraCapture` for `--seconds`, once
 with the grab thread (the default) and once reading in the loop
-(`grab_thread = false`, the old way). Per frame used: its true age
-(processing time - send time), the stamp error (stamp - send time) and the
-time `take()` took. Rows: p50 / p99 of each, the bound 1 / fps + p99 take
-time, frames grabbed / dropped. A PNG of the ages over time goes beside the JSON.
+(`grab_thread = false`, the old way). Per frame used: its age from its stamp
+(processing start - stamp), its true age (processing start - send time), the
+stamp error (stamp - send time), the time `take()` took and the grab thread's
+stamp-to-decoded time. Rows: p50 / p99 of each and the bound
+1 / fps + p99 decode + p99 take (one frame period plus the processing a frame
+needs before it can be used), frames grabbed / dropped. A PNG of the ages over
+time goes beside the JSON.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ def run(fps: float, rate: float, seconds: float, log=print) -> tuple[list[dict],
     rows, series = [], {}
     try:
         for thread in (True, False):
-            t_, age, err, take = [], [], [], []
+            t_, age, err, take, sage = [], [], [], [], []
             with CameraCapture(url, "bench/cam", CaptureConfig(grab_thread=thread)) as cam:
                 t_start = time.time()
                 while time.time() < t_start + seconds:
@@ -46,21 +49,27 @@ def run(fps: float, rate: float, seconds: float, log=print) -> tuple[list[dict],
                     sent = frame_sent_at(f.image, t0)
                     t_.append(t0 - t_start)
                     age.append((t0 - sent) * 1e3)
+                    sage.append((t0 - f.stamp) * 1e3)
                     err.append((f.stamp - sent) * 1e3)
                     take.append((t1 - t0) * 1e3)
                 counters = dict(cam.counters)
+                dec = [d * 1e3 for d in cam.decode_s]
             skip = int(rate)  # the first second: connection set-up
-            a, e, k = age[skip:], err[skip:], take[skip:]
+            a, e, k, sa = age[skip:], err[skip:], take[skip:], sage[skip:]
             row = {"grab_thread": thread, "fps": fps, "rate_hz": rate, "frames_used": len(a),
+                   "stamp_age_p50_ms": percentiles(sa, 50)[0], "stamp_age_p99_ms": percentiles(sa, 99)[0],
                    "age_p50_ms": percentiles(a, 50)[0], "age_p99_ms": percentiles(a, 99)[0],
                    "stamp_err_p50_ms": percentiles(e, 50)[0], "stamp_err_p99_ms": percentiles(np.abs(e), 99)[0],
-                   "take_p99_ms": percentiles(k, 99)[0],
-                   "bound_ms": 1e3 / fps + percentiles(k, 99)[0], **counters}
+                   "take_p99_ms": percentiles(k, 99)[0], "decode_p99_ms": percentiles(dec, 99)[0],
+                   "bound_ms": 1e3 / fps + percentiles(dec, 99)[0] + percentiles(k, 99)[0], **counters}
+            row["stamp_age_p99_within_bound"] = bool(row["stamp_age_p99_ms"] <= row["bound_ms"])
             row["age_p99_within_bound"] = bool(row["age_p99_ms"] <= row["bound_ms"])
             rows.append(row)
             series[thread] = (np.array(t_), np.array(age))
-            log(f"grab_thread={thread}: age p50 {row['age_p50_ms']:.1f} ms, p99 {row['age_p99_ms']:.1f} ms "
-                f"(bound {row['bound_ms']:.1f} ms); stamp error p99 {row['stamp_err_p99_ms']:.1f} ms")
+            log(f"grab_thread={thread}: age from the stamp p50 {row['stamp_age_p50_ms']:.1f} ms, p99 "
+                f"{row['stamp_age_p99_ms']:.1f} ms; true age p50 {row['age_p50_ms']:.1f} ms, p99 "
+                f"{row['age_p99_ms']:.1f} ms (bound {row['bound_ms']:.1f} ms); stamp error p99 "
+                f"{row['stamp_err_p99_ms']:.1f} ms")
     finally:
         srv.shutdown()
         srv.server_close()

@@ -29,7 +29,7 @@ for `fail_after_s`. A failed capture is reopened by its thread with
 exponential backoff (`retry_min_s` doubling to `retry_max_s`); the node's
 other cameras are not affected. Counters: `grabbed`, `dropped` (grabbed but
 replaced by a newer one before the node took it), `stale` (node cycles with no
-new frame), `reopens`.
+new frame), `reopens`; `decode_s` holds the recent stamp-to-decoded times.
 
 `grab_thread = false` reads in the caller instead (the old way), kept only so
 the difference can be measured (`sapcope bench capture`).
@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -86,6 +87,7 @@ class CameraCapture:
         self.clock = clock
         self.is_file = isinstance(self.source, str) and _is_file_source(self.source)
         self.counters = {"grabbed": 0, "dropped": 0, "stale": 0, "reopens": 0}
+        self.decode_s: deque[float] = deque(maxlen=512)  # stamp -> frame decoded (retrieve), recent frames
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._frame: GrabbedFrame | None = None
@@ -166,6 +168,7 @@ class CameraCapture:
                     if not ok or image is None:
                         self._set_reason("retrieve failed")
                         break
+                    self.decode_s.append(self.clock() - stamp)
                     got_any = True
                     backoff = self.cfg.retry_min_s
                     self._publish(image, stamp, src)
@@ -197,6 +200,7 @@ class CameraCapture:
             return
         stamp, src = self._stamp(self._cap)
         ok, image = self._cap.retrieve()
+        self.decode_s.append(self.clock() - stamp)
         if ok and image is not None:
             self._publish(image, stamp, src)
 
