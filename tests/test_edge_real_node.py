@@ -64,7 +64,7 @@ def _site(tmp_path, router, extra):
     person_model(tmp_path / "pose.torchscript", cam)
     return site_path, [f"zenoh.connect=[\"{router}\"]", 'perception.detector.backend="torchscript"',
                        'perception.detector.model_path="pose.torchscript"', f"perception.detector.input_size={SIZE}",
-                       *extra]
+                       "perception.detector.threads=1", *extra]
 
 
 def _edge(site_path, sets, duration):
