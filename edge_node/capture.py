@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.config.calibration_file import _is_file_source
+from schemas.config.calibration_file import is_file_source
 from schemas.config.perception import CaptureConfig
 
 log = logging.getLogger(__name__)
@@ -85,7 +85,7 @@ class CameraCapture:
         self.camera_id = camera_id
         self.cfg = cfg
         self.clock = clock
-        self.is_file = isinstance(self.source, str) and _is_file_source(self.source)
+        self.is_file = isinstance(self.source, str) and is_file_source(self.source)
         self.counters = {"grabbed": 0, "dropped": 0, "stale": 0, "reopens": 0}
         self.decode_s: deque[float] = deque(maxlen=512)  # stamp -> frame decoded (retrieve), recent frames
         self._lock = threading.Lock()

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.config.calibration_file import _is_file_source
+from schemas.config.calibration_file import is_file_source
 from schemas.config.site import SiteConfig
 
 TLS_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
@@ -121,7 +121,7 @@ def check_site_files(site: SiteConfig) -> list[FileCheck]:
             if cam.calibration is not None:
                 p = str(cam.calibration)
                 out.append(FileCheck(f"{where}.calibration", p, None if Path(p).is_file() else "does not exist"))
-            if cam.source is not None and _is_file_source(cam.source):
+            if cam.source is not None and is_file_source(cam.source):
                 out.append(_check_video(f"{where}.source", cam.source, cam.resolution))
         if node.lidar is not None and node.lidar.replay is not None:
             key, path = f"nodes[{ni}].lidar.replay", node.lidar.replay

@@ -28,8 +28,7 @@ def models(tmp_path_factory):
 
 def test_set_reaches_list_items_by_id_or_index():
     site = load_site(SITE, ["nodes.isn1.cameras.left.fx=612.5", "nodes.1.cameras.1.k1=0.01",
-                            "nodes.isn2.lidar.max_age_s=0.5", "nodes.isn1/right.camera_rate_hz=5"]
-                     [:3] + ["nodes.isn1.cameras.isn1/right.cy=300.0"])
+                            "nodes.isn2.lidar.max_age_s=0.5", "nodes.isn1.cameras.isn1/right.cy=300.0"])
     assert site.node("isn1").camera("isn1/left").fx == 612.5
     assert site.node("isn2").camera("isn2/right").k1 == 0.01
     assert site.node("isn2").lidar.max_age_s == 0.5

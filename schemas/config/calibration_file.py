@@ -32,7 +32,7 @@ from schemas.errors import ConfigError
 INTRINSIC_KEYS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
 
-def _is_file_source(source: str) -> bool:
+def is_file_source(source: str) -> bool:
     """A camera source that names a file (not a device index or a URL)."""
     return not (source.isdigit() or "://" in source or source.startswith("/dev/"))
 
@@ -53,7 +53,7 @@ def resolve_site_paths(data: dict[str, Any], base: Path) -> None:
         if not isinstance(node, dict):
             continue
         for cam in node.get("cameras", []) if isinstance(node.get("cameras"), list) else []:
-            fix(cam, "source", _is_file_source)
+            fix(cam, "source", is_file_source)
             fix(cam, "calibration")
         fix(node.get("lidar"), "replay")
 
