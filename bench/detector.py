@@ -2,18 +2,21 @@
 
 The same weights (`bench.tiny_pose`, the documented export layout, traced at
 each input size S) run through `TorchScriptPoseDetector` and
-`OnnxPoseDetector` on a 1280x720 image; inference calls of the two runtimes
-alternate, so machine load hits both alike. Rows per (backend, S, threads):
-p50 / p90 of the model call and of the whole `detect` (letterbox + model +
-decode) in ms, and the largest head difference between the runtimes. The
-model is tiny (a few MFLOPs): the ratio says how the runtimes' overheads
-compare, not what a trained YOLO11n-pose costs; rerun with a real export via
-`--torchscript/--onnx` for that.
+`OnnxPoseDetector` on a 1280x720 image. Each (backend, S, threads) runs in a
+fresh process of its own (so one runtime's thread pool cannot spin against
+the other's), in `--rounds` alternating rounds (A B A B: load drifts hit both);
+a row gives the median over rounds of each round's p50 and p90, of the model
+call and of the whole `detect` (letterbox + model + decode), in ms, and the
+largest head difference between the runtimes. The model is tiny (~70 MFLOP at
+S = 320): the ratio says how the runtimes compare on a conv head like
+YOLO's, not what a trained YOLO11n-pose costs.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -23,42 +26,59 @@ from pathlib import Path
 import numpy as np
 
 
-def measure(ts_path: Path, onnx_path: Path, size: int, threads: int, n: int, log=print) -> list[dict]:
-    from bench.common import percentiles
+def _worker(backend: str, path: str, size: int, threads: int, n: int) -> dict:
+    """Time one backend in this process -> {"infer": [ms], "detect": [ms], "head": list}."""
     from edge_node.detectors.yolo_pose import OnnxPoseDetector, TorchScriptPoseDetector, preprocess
 
+    cls = TorchScriptPoseDetector if backend == "torchscript" else OnnxPoseDetector
+    det = cls(path, input_size=size, threads=threads)
     img = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
-    dets = {"torchscript": TorchScriptPoseDetector(ts_path, input_size=size, threads=threads),
-            "onnx": OnnxPoseDetector(onnx_path, input_size=size, threads=threads)}
     x, _, _ = preprocess(img, size)
-    heads = {k: d.infer(x) for k, d in dets.items()}
-    diff = float(np.max(np.abs(heads["torchscript"] - heads["onnx"])))
-    for d in dets.values():
-        for _ in range(3):
-            d.detect(img, 0.0)
-    t_inf = {k: [] for k in dets}
-    t_det = {k: [] for k in dets}
-    for i in range(n):
-        for k, d in dets.items():
-            t0 = time.perf_counter()
-            d.infer(x)
-            t1 = time.perf_counter()
-            d.detect(img, 0.0)
-            t2 = time.perf_counter()
-            t_inf[k].append((t1 - t0) * 1e3)
-            t_det[k].append((t2 - t1) * 1e3)
-        if (i + 1) % max(1, n // 4) == 0:
-            log(f"  S={size} threads={threads}: {i + 1}/{n}")
+    head = det.infer(x)
+    for _ in range(5):
+        det.detect(img, 0.0)
+    inf, dt = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        det.infer(x)
+        t1 = time.perf_counter()
+        det.detect(img, 0.0)
+        inf.append((t1 - t0) * 1e3)
+        dt.append((time.perf_counter() - t1) * 1e3)
+    return {"infer": inf, "detect": dt, "head": head[0, :, :64].tolist()}
+
+
+def _run_worker(backend: str, path: Path, size: int, threads: int, n: int) -> dict:
+    out = subprocess.run([sys.executable, "-m", "bench.detector", "--worker", backend, str(path), str(size),
+                          str(threads), str(n)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def measure(paths: dict[str, Path], size: int, threads: int, n: int, rounds: int, log=print) -> list[dict]:
+    from bench.common import percentiles
+
+    res = {k: [] for k in paths}
+    for r in range(rounds):
+        for k, path in paths.items():
+            res[k].append(_run_worker(k, path, size, threads, n))
+        log(f"  S={size} threads={threads}: round {r + 1}/{rounds}")
+    diff = float(np.max(np.abs(np.asarray(res["torchscript"][0]["head"]) - np.asarray(res["onnx"][0]["head"]))))
     rows = []
-    for k in dets:
-        p50, p90 = percentiles(t_inf[k], 50, 90)
-        d50, d90 = percentiles(t_det[k], 50, 90)
-        rows.append({"backend": k, "input_size": size, "threads": threads, "n": n, "infer_p50_ms": p50,
-                     "infer_p90_ms": p90, "detect_p50_ms": d50, "detect_p90_ms": d90, "max_head_diff": diff})
+    for k, runs in res.items():
+        stat = {f"{what}_{q}_ms": float(np.median([percentiles(run[what], int(q[1:]))[0] for run in runs]))
+                for what in ("infer", "detect") for q in ("p50", "p90")}
+        rows.append({"backend": k, "input_size": size, "threads": threads, "n": n * rounds, **stat,
+                     "max_head_diff": diff})
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    warnings.filterwarnings("ignore")
+    if argv and argv[0] == "--worker":
+        b, path, size, threads, n = argv[1:6]
+        print(json.dumps(_worker(b, path, int(size), int(threads), int(n))))
+        return 0
     from bench.common import print_rows, write_json
     from bench.tiny_pose import export, make_model
 
@@ -66,15 +86,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, required=True)
     ap.add_argument("--sizes", type=int, nargs="+", default=[320, 640])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("-n", type=int, default=40, help="timed calls per backend and setting")
+    ap.add_argument("-n", type=int, default=30, help="timed calls per backend, setting and round")
+    ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args(argv)
-    warnings.filterwarnings("ignore", category=DeprecationWarning)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes:
             ts, onnx = export(make_model(), Path(tmp) / str(size), size)
             for threads in args.threads:
-                rows += measure(ts, onnx, size, threads, args.n, log=lambda s: print(s, file=sys.stderr, flush=True))
+                rows += measure({"torchscript": ts, "onnx": onnx}, size, threads, args.n, args.rounds,
+                                log=lambda s: print(s, file=sys.stderr, flush=True))
     write_json("detector", rows, args.json)
     print_rows(rows)
     return 0
