@@ -27,7 +27,9 @@ VLP16 = ["nodes.isn1.lidar.vfov_deg=[-15.0, 15.0]", "nodes.isn1.lidar.pitch_deg=
 
 
 def write_video(path, n=50, fps=25.0, size=(640, 480)):
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
+    """A recorded camera: MJPG in .avi, MPEG-4 part 2 in .mp4 (frame number drawn in)."""
+    fourcc = "mp4v" if str(path).endswith(".mp4") else "MJPG"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
     assert out.isOpened()
     for i in range(n):
         img = np.full((size[1], size[0], 3), 40, np.uint8)
@@ -51,8 +53,9 @@ def _serve(fps=25.0):
     return srv, f"http://127.0.0.1:{srv.server_address[1]}/stream.mjpg"
 
 
-def test_a_video_file_plays_like_a_camera_at_its_rate_and_loops(tmp_path):
-    path = write_video(tmp_path / "cam.avi", n=20, fps=25.0)
+@pytest.mark.parametrize("name", ["cam.avi", "cam.mp4"])
+def test_a_video_file_plays_like_a_camera_at_its_rate_and_loops(tmp_path, name):
+    path = write_video(tmp_path / name, n=20, fps=25.0)
     with CameraCapture(str(path), "isn1/left", CaptureConfig()) as cam:
         frames, t_end = [], time.time() + 2.0
         while time.time() < t_end:
