@@ -9,7 +9,7 @@ with the *calibrated* intrinsics. Rows per camera: errors of fx, fy (%),
 cx, cy (px), position (m), yaw, pitch, roll (deg), the reprojection RMS and
 the floor residual. `--out-site FILE` writes the site with every camera's
 calibrated values merged in (`edge_node.calibration.site_text`), the input
-to `sapcope bench perception --site FILE --truth-site SITE`; an overlay PNG
+to `sapcope bench perception --site FILE --truth-site SITE`; an overlay JPEG
 per camera goes beside the JSON.
 """
 
@@ -95,7 +95,8 @@ def run(site_path: Path, views: int, markers: int, seed: int, out_site: Path | N
             log("  " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
             text = merge_camera(text, cam.id, values)
             if plot_dir is not None:
-                cv2.imwrite(str(plot_dir / f"calibration_overlay_{cam.id.replace('/', '_')}.png"), over)
+                cv2.imwrite(str(plot_dir / f"calibration_overlay_{cam.id.replace('/', '_')}.jpg"), over,
+                            [cv2.IMWRITE_JPEG_QUALITY, 85])
     if out_site is not None:
         out_site.parent.mkdir(parents=True, exist_ok=True)
         # relative paths in the site (zenoh.config_file, model_path ...) now resolve against out_site's folder
