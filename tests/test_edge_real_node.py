@@ -127,14 +127,15 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     # of the ~0.3 it needs at 10 Hz (two 720p MJPG decodes at 25 fps + the frame), hence the margin
     assert 4.0 <= rate <= 10.5 and len(msgs) >= 240
     assert gaps.max() < 1.5 and np.all(gaps > 0)  # never stalled, never the same frame twice
-    assert np.mean([m.pose.shape[0] >= 1 for _, m in msgs]) > 0.95  # the model's person is seen and located
     last = healths[-1]
     assert last.counters["frame_errors"] == 0 and last.status == "ok", last
     assert all(last.detail[c] == "ok" for c in ("isn1/left", "isn1/right")), last.detail
     assert sum(h.detail.get("lidar") == "ok" for h in healths) >= 0.8 * len(healths), [h.detail for h in healths]
     assert last.counters["lidar.scans"] > 300 and last.counters["isn1/left.dropped"] > 100  # 25 fps used at 10 Hz
-    xy = np.concatenate([m.pose[:, :2] for _, m in msgs if m.pose.shape[0]])
-    assert np.median(np.linalg.norm(xy - [4.5, 0.3], axis=1)) < 0.5
+    # the left camera's person, located from the video frames' detections (the one model also puts a
+    # person into the right camera's image, which that camera places elsewhere)
+    near = [m.pose.shape[0] and np.min(np.linalg.norm(m.pose[:, :2] - [4.5, 0.3], axis=1)) < 0.3 for _, m in msgs]
+    assert np.mean(near) > 0.95
 
 
 def test_a_killed_camera_stream_is_failed_in_health_within_2_s_and_ok_after_it_returns(tmp_path, router):
