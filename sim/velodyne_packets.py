@@ -11,8 +11,8 @@ EL[l]; a block's second firing lies half-way to the next block's azimuth.
 `encode_scan` bins points of the sensor frame (x forward, y left, z up, as
 velodyne-decoder returns them) into that grid: column = round(az / h_res),
 laser = nearest elevation (within 1 deg), the nearest return per cell. The
-emitter (`python -m sim.velodyne_emitter`-style `VelodyneEmitter`) renders a
-node's simulated LiDAR of the empty hallway and sends one revolution per
+emitter (`VelodyneEmitter`, `python -m sim.velodyne_packets`) renders a
+node's simulated LiDAR of the hallway (and of still people, if given) and sends one revolution per
 1 / rate_hz as UDP packets to a loopback port, paced like a spinning sensor.
 """
 
@@ -68,16 +68,18 @@ def encode_scan(points: np.ndarray, h_res_deg: float, t_us_past_hour: int = 0,
 
 
 class VelodyneEmitter:
-    """Sends a node's simulated LiDAR (empty hallway) as VLP-16 packets to udp (host, port)."""
+    """Sends a node's simulated LiDAR as VLP-16 packets to udp (host, port): the hallway, and the
+    people of `frame` (a sim.detector_noise.SimFrame, standing still) if given."""
 
-    def __init__(self, lidar_cfg, hallway, address: tuple[str, int], seed: int = 0) -> None:
+    def __init__(self, lidar_cfg, hallway, address: tuple[str, int], seed: int = 0, frame=None) -> None:
         from sim.detector_noise import SimFrame
         from sim.lidar import SimLidar, hallway_rects
 
         self.cfg = lidar_cfg
         self.address = address
         self.sim = SimLidar(lidar_cfg, hallway_rects(hallway), np.random.default_rng(seed))
-        self.frame = SimFrame(np.zeros((0, 17, 3)), np.zeros(0, np.int64), np.zeros(0), None, None)
+        self.frame = frame if frame is not None else SimFrame(np.zeros((0, 17, 3)), np.zeros(0, np.int64),
+                                                              np.zeros(0), None, None)
         self.sent = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

@@ -19,10 +19,11 @@ from schemas.bus import Bus
 from schemas.config import load_site
 from schemas.config.zenoh import ZenohConfig
 from schemas.messages import Health, NodeDetections
+from sim.detector_noise import SimFrame
 from sim.skeleton import bodies_from_stature, pose_joints
 from sim.velodyne_packets import VelodyneEmitter
 from tests.conftest import REPO
-from tests.test_edge_capture import VLP16, free_udp_port, write_video
+from tests.test_edge_capture import free_udp_port, write_video
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 SITE = REPO / "deploy" / "site.toml"
@@ -40,10 +41,21 @@ class _FixedHead(torch.nn.Module):
         return self.head + 0.0 * x.mean()
 
 
+PERSON_XY = (4.5, 0.3)
+# a VLP-16 facing the person from 2 m (forward -x, pitched 35 deg down: beams -50..-20 deg)
+LIVE_VLP16 = ["nodes.isn1.lidar.vfov_deg=[-15.0, 15.0]", "nodes.isn1.lidar.pitch_deg=35.0",
+              "nodes.isn1.lidar.yaw_deg=180.0"]
+
+
+def person_joints() -> np.ndarray:
+    """A person (1.72 m) standing at PERSON_XY, (17, 3)."""
+    return pose_joints(np.array([PERSON_XY]), np.array([0.0]), np.array([0.0]), np.array([0.0]),
+                       bodies_from_stature(np.array([1.72])))[0]
+
+
 def person_model(path, cam) -> None:
-    """A TorchScript model whose head holds a standing person at (4.5, 0.3) as `cam` sees it."""
-    joints = pose_joints(np.array([[4.5, 0.3]]), np.array([0.0]), np.array([0.0]), np.array([0.0]),
-                         bodies_from_stature(np.array([1.72])))[0]
+    """A TorchScript model whose head holds the standing person as `cam` sees it."""
+    joints = person_joints()
     px, ok = CameraGeometry(cam).project(joints)
     assert ok.all()
     _, r, pad = letterbox(np.zeros((cam.resolution[1], cam.resolution[0], 3), np.uint8), SIZE)
@@ -81,12 +93,13 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     port = free_udp_port()
     site_path, sets = _site(tmp_path, router, [
         'nodes.isn1.cameras.left.source="left.avi"', 'nodes.isn1.cameras.right.source="right.avi"',
-        f'nodes.isn1.lidar.live="udp/127.0.0.1:{port}"', *VLP16])
+        f'nodes.isn1.lidar.live="udp/127.0.0.1:{port}"', *LIVE_VLP16])
     site = load_site(site_path, sets)
     check = subprocess.run([sys.executable, "-m", "sapcope.cli", "config", "check", str(site_path),
                             *sum([["--set", s] for s in sets], [])], capture_output=True, text=True, cwd=REPO)
     assert check.returncode == 0, check.stderr
-    emitter = VelodyneEmitter(site.node("isn1").lidar, site.hallway, ("127.0.0.1", port)).start()
+    frame = SimFrame(person_joints()[None], np.array([0]), np.array([1.72]))
+    emitter = VelodyneEmitter(site.node("isn1").lidar, site.hallway, ("127.0.0.1", port), frame=frame).start()
     msgs, healths = [], []
     with Bus(ZenohConfig(connect=(router,)), site=site.site, process="central", source="cl") as bus:
         sub = bus.subscriber(keys.detections(site.site, "isn1"), NodeDetections, capacity=2000)
@@ -134,8 +147,10 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     assert last.counters["lidar.scans"] > 300 and last.counters["isn1/left.dropped"] > 100  # 25 fps used at 10 Hz
     # the left camera's person, located from the video frames' detections (the one model also puts a
     # person into the right camera's image, which that camera places elsewhere)
-    near = [m.pose.shape[0] and np.min(np.linalg.norm(m.pose[:, :2] - [4.5, 0.3], axis=1)) < 0.3 for _, m in msgs]
+    near = [m.pose.shape[0] and np.min(np.linalg.norm(m.pose[:, :2] - PERSON_XY, axis=1)) < 0.3 for _, m in msgs]
     assert np.mean(near) > 0.95
+    # and the live LiDAR's points on that person constrain its joints
+    assert np.mean([m.lidar_valid.any() for _, m in msgs]) > 0.8
 
 
 def test_a_killed_camera_stream_is_failed_in_health_within_2_s_and_ok_after_it_returns(tmp_path, router):
