@@ -1,14 +1,14 @@
 """Render a flat textured plane (a ChArUco board, floor markers) through a calibrated camera.
 
-For every output pixel u (distorted), the pinhole ray is x_n = undistort(K^-1 u)
-(cv2.undistortPoints, the inverse of the camera's distortion), the camera-frame
-ray d = R_pc^T ... in the plane's frame:
+(R_cp, t_cp) map plane points to the camera (x_c = R_cp X_p + t_cp). For every
+output pixel u (distorted) the pinhole ray is r = [x_n, 1] with
+x_n = undistort(K^-1 u) (cv2.undistortPoints, the inverse of the camera's
+distortion); in the plane's frame
 
-    ray in the plane frame:  o = -R_cp^T t_cp,  v = R_cp^T [x_n, 1]
+    origin  o = -R_cp^T t_cp,   direction  v = R_cp^T r
     hit on the plane z = 0:  s = -o_z / v_z,  (X, Y) = o_xy + s v_xy
-    texture pixel:           (X, Y) / metres_per_texel + texture origin
+    texture pixel:           (X, Y) / texel_m + origin_px
 
-where (R_cp, t_cp) map plane points to the camera (x_c = R_cp X_p + t_cp).
 The texture is sampled with cv2.remap (bilinear); pixels whose ray misses the
 plane or the texture get `background`. Output (H, W) uint8.
 """

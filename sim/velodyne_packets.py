@@ -31,8 +31,9 @@ _RANGE_UNIT = 0.002
 
 
 def encode_scan(points: np.ndarray, h_res_deg: float, t_us_past_hour: int = 0,
-                us_per_packet: float = 0.0) -> list[bytes]:
-    """Sensor-frame points (N, 3) -> VLP-16 packets covering one revolution (list of 1206-byte packets)."""
+                rev_us: float = 0.0) -> list[bytes]:
+    """Sensor-frame points (N, 3) -> VLP-16 packets covering one revolution (list of 1206-byte packets),
+    stamped t_us_past_hour + k rev_us / n_packets."""
     n_col = int(round(360.0 / h_res_deg))
     n_col += n_col % 2
     grid = np.zeros((n_col, LASERS))
@@ -51,6 +52,7 @@ def encode_scan(points: np.ndarray, h_res_deg: float, t_us_past_hour: int = 0,
     dist = np.round(grid / _RANGE_UNIT).astype(np.int64).clip(0, 65535)
     packets = []
     cols_per_packet = 2 * BLOCKS
+    n_packets = -(-n_col // cols_per_packet)
     for k, c0 in enumerate(range(0, n_col, cols_per_packet)):
         b = bytearray()
         for blk in range(BLOCKS):
@@ -61,7 +63,7 @@ def encode_scan(points: np.ndarray, h_res_deg: float, t_us_past_hour: int = 0,
                 for laser_i in range(LASERS):
                     d = int(dist[(c + f) % n_col, laser_i])
                     b += struct.pack("<HB", d, 100 if d else 0)
-        ts = int(t_us_past_hour + k * us_per_packet) % 3_600_000_000
+        ts = int(t_us_past_hour + k * rev_us / n_packets) % 3_600_000_000
         b += struct.pack("<I", ts) + bytes([0x37, 0x22])
         packets.append(bytes(b))
     return packets
@@ -98,7 +100,7 @@ class VelodyneEmitter:
                 t0 = time.monotonic()
                 now = time.time()
                 us = int((now % 3600.0) * 1e6)
-                pkts = encode_scan(self.sensor_points(now), self.cfg.h_res_deg, us, period * 1e6 / 40)
+                pkts = encode_scan(self.sensor_points(now), self.cfg.h_res_deg, us, period * 1e6)
                 dt = period / len(pkts)
                 for i, pkt in enumerate(pkts):
                     sock.sendto(pkt, self.address)

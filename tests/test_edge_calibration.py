@@ -90,6 +90,10 @@ def test_yaml_files_round_trip_and_import_into_a_site(tmp_path, intrinsics):
                    "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [540.5, 0, 640.5, 0, 541.5, 360.5, 0, 0, 1]\n"
                    "distortion_model: plumb_bob\n"
                    "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [-0.08, 0.02, 0.001, -0.001, 0.0]\n")
+    r = subprocess.run([sys.executable, "-m", "sapcope.cli", "calibrate", "import", str(ros), "--camera", "isn1/left"],
+                       capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert 'id = "isn1/left"' in r.stdout and "fx = 540.5" in r.stdout and "p1 = 0.001" in r.stdout
     text = SITE.read_text()
     block = 'id = "isn1/left"\nresolution = [1280, 720]\nfx = 537.0\nfy = 537.0\ncx = 642.3\ncy = 361.1\n' \
             'k1 = -0.085\nk2 = 0.021\np1 = 0.0004\np2 = -0.0003\nk3 = -0.002\n'

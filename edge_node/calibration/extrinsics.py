@@ -107,7 +107,7 @@ def floor_points(px: np.ndarray, K: np.ndarray, dist: np.ndarray, R: np.ndarray,
                  z: np.ndarray) -> np.ndarray:
     """Distorted pixels (N, 2) -> world points (N, 3) on the planes z (N,) along their rays."""
     u = undistort_points(px, K, dist)
-    rays_c = np.column_stack([np.linalg.solve(K, np.column_stack([u, np.ones(len(u))]).T).T])
+    rays_c = np.linalg.solve(K, np.column_stack([u, np.ones(len(u))]).T).T  # (N, 3) camera frame
     C = -R.T @ t
     d = rays_c @ R  # world directions (R^T r)
     s = (z - C[2]) / d[:, 2]
