@@ -11,6 +11,7 @@ are exercised on the same weights. `export(model, dir, S)` writes
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 
@@ -50,7 +51,9 @@ def export(model, folder: str | Path, size: int) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(1, 3, size, size)
     ts, onnx = folder / "tiny_pose.torchscript", folder / "tiny_pose.onnx"
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # the input size becomes a constant of the trace: an export is for one S, as Ultralytics' are
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         torch.jit.trace(model, x).save(str(ts))
         torch.onnx.export(model, (x,), str(onnx), input_names=["images"], output_names=["output0"],
                           opset_version=17, dynamo=False)
