@@ -135,10 +135,10 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     print(f"{len(msgs)} NodeDetections in 60 s: {rate:.2f} Hz, capture-stamp gaps p50 {np.median(gaps):.3f} s "
           f"max {gaps.max():.3f} s; people per message {np.mean([m.pose.shape[0] for _, m in msgs]):.2f}; "
           f"lidar-constrained joints per message {np.mean([m.lidar_valid.sum() for _, m in msgs]):.1f}")
-    # configured 10 Hz; the node skips a grid instant only when it did not get the CPU in time. Measured on
-    # the shared 2-core machine: 10.0 Hz with the load average at 3, 9.1-9.9 Hz at 4-8, 4.4-7.0 Hz at 10-20 (the node
-    # then got ~0.2 of a core of the ~0.3 it needs at 10 Hz: two 720p MJPG decodes at 25 fps + the
-    # frame), hence the margin
+    # configured 10 Hz; the node skips a grid instant only when it did not get the CPU in time. Measured
+    # on the shared 2-core machine: 10.0 Hz with the load average at 3, 9.1-9.9 Hz at 4-8, 4.4-7.0 Hz at
+    # 10-20 (the node then got ~0.2 of a core of the ~0.3 it needs at 10 Hz: two 720p MJPG decodes at
+    # 25 fps + the frame), hence the margin
     assert 4.0 <= rate <= 10.5 and len(msgs) >= 240
     assert gaps.max() < 1.5 and np.all(gaps > 0)  # never stalled, never the same frame twice
     last = healths[-1]
