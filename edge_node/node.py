@@ -88,9 +88,6 @@ def main(argv: list[str] | None = None) -> int:
     from sapcope.signals import stop_event
     from sapcope.warmup import warm_edge
     from sapcope.site_args import add_site_arguments, site_from_args
-    from schemas import keys
-    from schemas.bus import Bus, HealthReporter
-    from schemas.messages import NodeDetections, WorldTruth
     from sim.lidar import hallway_rects
 
     ap = argparse.ArgumentParser(prog="sapcope edge", description=__doc__.split("\n\n")[0])
@@ -102,16 +99,34 @@ def main(argv: list[str] | None = None) -> int:
     site = site_from_args(args)
     node = site.node(args.node)
     stop = stop_event()
-    pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway), (site.robot.length_m, site.robot.width_m))
-    warm_edge()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
     sim_mode = site.perception.detector.backend == "sim"
     seed = args.seed if args.seed is not None else sum(map(ord, node.id))
     period = 1.0 / node.camera_rate_hz
     counters = {"frames": 0, "published": 0, "stalled": 0, "frame_errors": 0}
     cam_status = {c.id: "starting" for c in node.cameras}
-    last_kinds: dict[str, str] = {}
-    t_end = None if args.duration is None else time.monotonic() + args.duration
+    # real inputs first: a missing model or a busy LiDAR port fails at once (ConfigError, exit 2), before
+    # the kernels are compiled and the bus is joined
+    real = None if sim_mode else _real_input(site, node, cam_status, counters)
+    try:
+        pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway),
+                            (site.robot.length_m, site.robot.width_m))
+        warm_edge()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_status, t_end)
+    finally:
+        if real is not None:
+            real.close()
+    log.info("edge %s stopped: %s", node.id, counters)
+    return 0
 
+
+def _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_status, t_end) -> None:
+    """The node loop on the bus (see module docstring)."""
+    from schemas import keys
+    from schemas.bus import Bus, HealthReporter
+    from schemas.messages import NodeDetections, WorldTruth
+
+    last_kinds: dict[str, str] = {}
     with Bus(site.zenoh, site=site.site, process="edge", source=node.id) as bus:
         pub = bus.publisher(keys.detections(site.site, node.id), NodeDetections)
         health = HealthReporter(bus, period_s=1.0)
@@ -120,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             truth_sub = bus.subscriber(keys.truth(site.site), WorldTruth)
             get = _sim_input(sensors, truth_sub, cam_status)
         else:
-            get = _real_input(site, node, cam_status, counters)
+            get = real
         log.info("edge %s up (%s mode, %.1f Hz, cameras %s)", node.id, "sim" if sim_mode else "real",
                  node.camera_rate_hz, [c.id for c in node.cameras])
         # Frames are triggered on a common time grid (multiples of the period
@@ -152,10 +167,6 @@ def main(argv: list[str] | None = None) -> int:
             last_kinds = kinds
             stop.wait(period - time.time() % period)  # the next grid instant; a missed one is skipped
         health.tick(status="ok", counters=counters, detail=dict(cam_status), force=True)
-        if hasattr(get, "close"):
-            get.close()
-    log.info("edge %s stopped: %s", node.id, counters)
-    return 0
 
 
 def _sim_input(sensors: _SimSensors, truth_sub, cam_status: dict):
@@ -200,22 +211,33 @@ class _RealInput:
         from edge_node.detectors import make_detector
         from edge_node.sources import LidarReplaySource
 
+        from schemas.errors import ConfigError
+
         self.cam_status, self.counters = cam_status, counters
         self.cams, self.detectors = [], []
         for c in node.cameras:
             if c.source is None:
-                raise ValueError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
-            self.detectors.append(make_detector(site.perception.detector, c, site.perception.sim_noise))
-        for c in node.cameras:
-            self.cams.append(CameraCapture(c.source, c.id, site.perception.capture))
+                raise ConfigError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
+        try:  # a missing or unloadable model is a one-line error naming the key, not a traceback
+            self.detectors = [make_detector(site.perception.detector, c, site.perception.sim_noise)
+                              for c in node.cameras]
+        except (OSError, ValueError, RuntimeError, ImportError) as exc:
+            raise ConfigError(f"perception.detector ({site.perception.detector.backend}, model_path = "
+                              f"{site.perception.detector.model_path}): {exc}") from None
         self.lidar_cfg = node.lidar
         self.lidar = None
-        if node.lidar is not None and node.lidar.live is not None:
-            from edge_node.lidar.live import VelodyneLiveSource
+        try:
+            if node.lidar is not None and node.lidar.live is not None:
+                from edge_node.lidar.live import VelodyneLiveSource
 
-            self.lidar = VelodyneLiveSource(node.lidar)
-        elif node.lidar is not None and node.lidar.replay is not None:
-            self.lidar = LidarReplaySource(node.lidar.replay, node.lidar, start=time.time(), loop=True)
+                self.lidar = VelodyneLiveSource(node.lidar)
+            elif node.lidar is not None and node.lidar.replay is not None:
+                self.lidar = LidarReplaySource(node.lidar.replay, node.lidar, start=time.time(), loop=True)
+        except (OSError, ValueError, ImportError) as exc:
+            key = "live" if node.lidar.live is not None else "replay"
+            raise ConfigError(f"nodes {node.id}: lidar.{key} = {getattr(node.lidar, key)}: {exc}") from None
+        for c in node.cameras:  # last: nothing to stop if the above failed
+            self.cams.append(CameraCapture(c.source, c.id, site.perception.capture))
         if self.lidar is not None:
             cam_status["lidar"] = "starting"
 

@@ -132,3 +132,18 @@ def test_config_check_follows_the_zenoh_config_to_its_tls_files(tmp_path):
     r = _check(site_path, 'zenoh.config_file="client.json5"')
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("ok")
+
+
+def test_a_real_node_with_a_missing_model_exits_2_naming_the_key(tmp_path):
+    site_path = tmp_path / "site.toml"
+    site_path.write_text(SITE.read_text())
+    args = [sys.executable, "-m", "sapcope.cli", "edge", "--site", str(site_path), "--node", "isn1", "--duration", "5"]
+    for s in ('perception.detector.backend="onnx"', 'perception.detector.model_path="models/pose.onnx"',
+              'nodes.isn1.cameras.left.source="left.avi"', 'nodes.isn1.cameras.right.source="right.avi"',
+              'zenoh.connect=["tcp/127.0.0.1:9"]'):
+        args += ["--set", s]
+    r = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    assert f"perception.detector (onnx, model_path = {tmp_path / 'models' / 'pose.onnx'})" in r.stderr
+    assert "does not exist" in r.stderr
