@@ -32,8 +32,9 @@ COPY bench ./bench
 COPY sapcope ./sapcope
 COPY recorder ./recorder
 COPY deploy ./deploy
-# viz: `sapcope record|replay|view|render` (mcap, foxglove-sdk)
-RUN pip install ".[serial,viz]"
+# viz: `sapcope record|replay|view|render` (mcap, foxglove-sdk); onnx, lidar: a real edge node's
+# ONNX Runtime detector and live Velodyne input (torch stays out of the image: use the onnx backend)
+RUN pip install ".[serial,viz,onnx,lidar]"
 # numba's machine code for the pose / tracking kernels, compiled at build time
 # into a cache the runtime user can read (and refresh)
 ENV NUMBA_CACHE_DIR=/opt/sapcope/numba_cache
