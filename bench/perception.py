@@ -104,20 +104,25 @@ def _truth_from_motion(path: Path) -> WalkRecording:
     return WalkRecording(m.t, joints, np.where(present[..., None], pos, np.nan), np.where(present, yaw, np.nan), stature)
 
 
-def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "", noise=None) -> BenchData:
+def simulate(site: SiteConfig, rec: WalkRecording, seed: int, scenario: str = "", noise=None,
+             truth_site: SiteConfig | None = None) -> BenchData:
     """Render rec through every node's sensors and run both pipelines on the same data.
 
     noise: the simulated detector's `SimNoiseConfig` (default the site's reference
-    `[perception.sim_noise]`); the estimator keeps the site's assumed model either way."""
+    `[perception.sim_noise]`); the estimator keeps the site's assumed model either way.
+    With truth_site, the sensors are truth_site's cameras/LiDARs (the real mounting) and the
+    pipelines use site's (e.g. a calibrated site file), matched by node id."""
     rng = np.random.default_rng(seed)
     noise = site.perception.sim_noise if noise is None else noise
+    true_nodes = {n.id: n for n in (truth_site or site).nodes}
     rects = hallway_rects(site.hallway)
     nodes = [n.id for n in site.nodes]
     frames = {"cam_only": {n: [] for n in nodes}, "cam_lidar": {n: [] for n in nodes}}
     sensors = []
     for node in site.nodes:
-        dets = [SimKeypointDetector(VirtualCamera(c), noise, rng) for c in node.cameras]
-        lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
+        true = true_nodes[node.id]
+        dets = [SimKeypointDetector(VirtualCamera(true.camera(c.id)), noise, rng) for c in node.cameras]
+        lidar = SimLidar(true.lidar, rects, rng) if true.lidar is not None else None
         pipes = {m: EdgePipeline(node, site.perception, rects) for m in ("cam_only", "cam_lidar")}
         sensors.append((node, pipes, dets, lidar))
     present = np.all(np.isfinite(rec.joints), axis=(2, 3))
@@ -332,12 +337,12 @@ def coop_hook():
 
 
 def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = False, noise=None,
-               scenario: str = "walkers") -> BenchData:
+               scenario: str = "walkers", truth_site: SiteConfig | None = None) -> BenchData:
     """The bench's world: a recorded motion, or the built-in `scenario`: "walkers" (SCENARIOS) or
     "not_walking" (NOT_WALKING: people standing and talking, turning on the spot, bending, stepping
-    sideways, `sim.non_walkers`)."""
+    sideways, `sim.non_walkers`). truth_site: see `simulate`."""
     if motion is not None:
-        return simulate(site, _truth_from_motion(motion), seed, motion.stem, noise)
+        return simulate(site, _truth_from_motion(motion), seed, motion.stem, noise, truth_site)
     parts = []
     if scenario == "not_walking":
         from sim.non_walkers import record_non_walkers
@@ -345,29 +350,32 @@ def build_data(site: SiteConfig, motion: Path | None, seed: int, quick: bool = F
         for n, dur, off in NOT_WALKING:
             dur = min(dur, 6.0) if quick else dur
             rec = record_non_walkers(n, dur, 1.0 / RATE_HZ, seed=seed * 100 + off)
-            parts.append(simulate(site, rec, seed * 100 + off + 7, f"still{n}", noise))
+            parts.append(simulate(site, rec, seed * 100 + off + 7, f"still{n}", noise, truth_site))
         return concat(parts)
     for n, dur, off in SCENARIOS:
         dur = min(dur, 6.0) if quick else dur
         rec = record_walk(n, dur, 1.0 / RATE_HZ, seed=seed * 100 + off)
-        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}", noise))
+        parts.append(simulate(site, rec, seed * 100 + off + 7, f"walk{n}", noise, truth_site))
     return concat(parts)
 
 
 def run(site_path: Path, motion: Path | None, seed: int, out: Path | None, quick: bool = False,
-        log=print, detector_noise: list[str] | None = None, scenarios: tuple[str, ...] = ("walkers",)) -> list[dict]:
+        log=print, detector_noise: list[str] | None = None, scenarios: tuple[str, ...] = ("walkers",),
+        truth_site_path: Path | None = None) -> list[dict]:
     """The table. detector_noise: levels of `bench.detector_mismatch` (rows tagged "detector_noise"),
     None: the reference detector only (untagged); scenarios: built-in worlds (rows tagged "scenario",
-    the first one's files written to `out`, the others' to `out/<scenario>/`)."""
+    the first one's files written to `out`, the others' to `out/<scenario>/`); truth_site_path: a site whose
+    cameras simulate the sensors while the pipelines use site_path's (e.g. a calibrated site file)."""
     from bench.detector_mismatch import mismatched_noise
 
     site = load_site(site_path)
+    truth_site = load_site(truth_site_path) if truth_site_path is not None else None
     rows = []
     for level in (detector_noise or [None]):
         noise = None if level is None else mismatched_noise(site.perception.sim_noise, level)
         for si, scen in enumerate((motion.stem,) if motion is not None else scenarios):
             t0 = time.perf_counter()
-            data = build_data(site, motion, seed, quick, noise, scen)
+            data = build_data(site, motion, seed, quick, noise, scen, truth_site)
             tag = {"scenario": scen} | ({} if level is None else {"detector_noise": level})
             log(f"{tag}: simulated {len(data.t)} frames x {len(data.nodes)} nodes in {time.perf_counter() - t0:.1f} s")
             where = None
@@ -407,6 +415,9 @@ def main(argv: list[str] | None = None) -> int:
                          "or 'heavy' (bench.detector_mismatch); the estimator keeps the deployed model")
     ap.add_argument("--scenario", default="walkers,not_walking",
                     help="built-in worlds, comma separated: walkers, not_walking (default both)")
+    ap.add_argument("--truth-site", type=Path, default=None,
+                    help="simulate the sensors with this site's cameras (the true mounting) while the pipelines use "
+                    "--site's (e.g. a calibrated site file from `sapcope bench calibration`)")
     args = ap.parse_args(argv)
     try:
         from bench.detector_mismatch import parse_levels
@@ -417,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         if bad or not scen:
             raise ValueError(f"--scenario: unknown {', '.join(bad) or '(none)'}; use walkers and/or not_walking")
         rows = run(args.site, args.motion, args.seed, args.out, args.quick, log=lambda s: print(s, file=sys.stderr),
-                   detector_noise=levels, scenarios=scen)
+                   detector_noise=levels, scenarios=scen, truth_site_path=args.truth_site)
     except (ValueError, OSError) as exc:
         print(f"bench perception: {exc}", file=sys.stderr)
         return 2
