@@ -4,9 +4,11 @@ A thin shell around the pure cores (command gate, limits, watchdog) and an
 actuator driver:
 
     PlanCommand (reliable) --> gate --> controller (watchdog, modes, limits) --> driver
-                                                                                  |
+                                          ^ separation cap                         |
+    Tracks (latest) --> separation monitor                                         |
     RobotState at state_rate_hz (20 Hz) <-----------------------------------------'
-    Health every second (accepted / rejected counts, capture->command latency)
+    Health every second (accepted / rejected counts, capture->command latency,
+    separation interventions by reason)
 
 - Commands are received in Zenoh's thread, stamped with their arrival time and
   queued; the control loop (bridge.control_rate_hz, 50 Hz) gates them, steps
@@ -20,6 +22,13 @@ actuator driver:
   `header.capture_ns` (the capture stamp of the oldest perception data the
   plan used) -- "capture to command at the bridge". Percentiles go into the
   Health message and the `--stats-json` file written at exit.
+- Speed-and-separation monitor (`app_layer.separation`, `[bridge.separation]`):
+  the central layer's `Tracks` (only from `bridge.allowed_sources`; others
+  count as `tracks_unauthorised_source`) and the driver's own pose/velocity
+  give a wheel-speed cap each tick, applied to the followed command before the
+  absolute/rate limits, so a falling cap is followed at the rate limit. Stale
+  tracks cap to creep speed, none or dead tracks to zero. Cycles in which it
+  lowered the speed are counted as `separation_<reason>` in Health.
 - The watchdog runs on the monotonic clock; the wall clock is only used to
   compare the command's stamps (which are wall-clock ns from other hosts).
 - SIGTERM / SIGINT: controlled stop (ramp to zero within the rate limits),
@@ -43,7 +52,9 @@ import numpy as np
 from app_layer.command_gate import MALFORMED, UNAUTHORISED, CommandGate
 from app_layer.drivers import make_driver
 from app_layer.drivers.base import Driver, DriverError, Feedback
+from app_layer.separation import SeparationCap, SeparationMonitor
 from app_layer.watchdog import BridgeController, Mode
+from central_layer.planning import kinematics
 
 log = logging.getLogger("sapcope.bridge")
 
@@ -96,6 +107,9 @@ class BridgeNode:
         self._inbox_lock = threading.Lock()
         self._estop_request: bool | None = None
         self._shutting_down = False
+        self.monitor = SeparationMonitor(bridge.separation, site.robot.length_m, site.robot.width_m)
+        self.sep_cap = SeparationCap(0.0, "dead", float("inf"), 0.0)
+        self._tracks = None  # latest Tracks from an allowed source (set in Zenoh's thread)
         self._bus = Bus(site.zenoh, site=site.site, process="bridge", source=self.robot_id)
         self._keys = keys
 
@@ -109,6 +123,29 @@ class BridgeNode:
                 self.gate_rejected[UNAUTHORISED] += 1
                 return
             self._inbox.append((msg, recv_ns, recv_mono))
+
+    def _on_tracks(self, msg) -> None:
+        if msg.header.source not in self.cfg.allowed_sources:
+            with self._inbox_lock:
+                self.gate_rejected["tracks_unauthorised_source"] += 1
+            return
+        self._tracks = msg  # latest wins; consumed by the control loop
+
+    def _separation(self, now_ns: int) -> SeparationCap:
+        """The monitor's cap now, from the latest Tracks and the driver's own pose/velocity."""
+        tracks, self._tracks = self._tracks, None
+        if tracks is not None:
+            try:
+                self.monitor.update_tracks(tracks.stamp_ns, tracks.state, tracks.track_class, tracks.confirmed)
+            except ValueError as exc:  # shapes the codec let through but the monitor can not use
+                self.counters["tracks_unusable"] += 1
+                log.warning("unusable tracks: %s", exc)
+        fb, target = self.feedback, self.ctrl.target
+        pose = np.asarray(fb.pose, float)
+        # direction the followed command drives the CG in (used while the bed stands)
+        travel = None if target is None else kinematics.derivatives(pose, target, self.site.robot.l_f,
+                                                                     self.site.robot.l_r)[:2]
+        return self.monitor.cap(pose, np.asarray(fb.velocity, float)[:2], now_ns, travel_dir=travel)
 
     def request_estop(self, latch: bool) -> None:
         self._estop_request = latch
@@ -161,7 +198,8 @@ class BridgeNode:
                 log.warning("e-stop reset by operator")
             self._estop_request = None
         self._gate_commands()
-        u = self.ctrl.step(now_mono)
+        cap = self.sep_cap = self._separation(time.time_ns())
+        u = self.ctrl.step(now_mono, shape=lambda target: self.monitor.limit(target, cap))
         try:
             self.feedback = self.driver.apply(u, dt)
         except DriverError as exc:
@@ -208,10 +246,12 @@ class BridgeNode:
 
     def stats(self) -> dict:
         lat = list(self.latency_ms)
+        counters = dict(self.counters)
+        counters.update({f"separation_{k}": int(v) for k, v in self.monitor.interventions.items()})
         return {
             "robot_id": self.robot_id,
             "mode": self.ctrl.mode.value,
-            "counters": dict(self.counters),
+            "counters": counters,
             "rejected": self.rejected(),
             "rejected_total": int(sum(self.rejected().values())),
             "latency_ms_p50": percentile_ms(lat, 50),
@@ -235,16 +275,20 @@ class BridgeNode:
                 "latency_ms_p99": f"{stats['latency_ms_p99']:.1f}",
                 "latency_n": str(stats["latency_n"]),
                 "driver": self.cfg.driver,
+                "separation_reason": self.sep_cap.reason,
+                "separation_cap_mps": f"{min(self.sep_cap.speed_mps, 99.0):.3f}",
+                "separation_nearest_m": f"{min(self.sep_cap.nearest_m, 999.0):.2f}",
             },
         )
 
     # -- main loop --------------------------------------------------------------------
     def run(self) -> int:
-        from schemas.messages import Health, PlanCommand, RobotState
+        from schemas.messages import Health, PlanCommand, RobotState, Tracks
 
         keys, site = self._keys, self.site.site
         with self._bus as bus:
             bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command)
+            bus.subscriber(keys.tracks(site), Tracks, callback=self._on_tracks)
             state_pub = bus.publisher(keys.robot_state(site, self.robot_id), RobotState)
             health_pub = bus.publisher(keys.health(site, "bridge", self.robot_id), Health)
             period = 1.0 / self.cfg.control_rate_hz

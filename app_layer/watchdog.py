@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Callable
 
 import numpy as np
 
@@ -127,8 +128,18 @@ class BridgeController:
         self._target = None
 
     # -- control tick -----------------------------------------------------------
-    def step(self, now: float) -> np.ndarray:
-        """Advance to time `now` and return the input to apply, shape (4,)."""
+    @property
+    def target(self) -> np.ndarray | None:
+        """The input being followed (the last accepted command's u0), None when not running."""
+        return None if self._target is None else self._target.copy()
+
+    def step(self, now: float, shape: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+        """Advance to time `now` and return the input to apply, shape (4,).
+
+        `shape` (e.g. the separation monitor's `limit`) maps the followed target
+        (4,) -> (4,) before the absolute and rate limits, so a cap that falls is
+        followed within the rate limits, never as a step.
+        """
         dt = 0.0 if self._last_t is None else max(0.0, float(now) - self._last_t)
         self._last_t = float(now)
         if self.mode is Mode.RUNNING:
@@ -137,7 +148,8 @@ class BridgeController:
             elif now - self._cmd_t > self.timeout_s:
                 self._trip(TRIP_TIMEOUT)
         if self.mode is Mode.RUNNING and self._target is not None:
-            self.u, _ = apply_limits(self._target, self.u, dt, self.limits)
+            target = self._target if shape is None else check_input(shape(self._target.copy()), "shaped target")
+            self.u, _ = apply_limits(target, self.u, dt, self.limits)
         else:
             # stopping / estop / idle: v_i <- sign(v_i) max(|v_i| - a dt, 0), steering held
             decel = (

@@ -35,14 +35,18 @@ FAKE_CL = textwrap.dedent(
     from schemas.config.site import load_site
     from schemas.bus import Bus
     from schemas import keys
-    from schemas.messages import Header, PlanCommand
+    from schemas.messages import Header, PlanCommand, Tracks
     site = load_site(sys.argv[1], [f'zenoh.connect=["tcp/127.0.0.1:{sys.argv[2]}"]'])
     speed = float(sys.argv[3])
     with Bus(site.zenoh, site=site.site, process="central", source=sys.argv[4]) as bus:
         pub = bus.publisher(keys.command(site.site, "bed1"), PlanCommand)
+        tracks = bus.publisher(keys.tracks(site.site), Tracks)  # nobody around (the separation monitor's input)
         print("fake cl publishing", flush=True)
         while True:
             now = time.time_ns()
+            tracks.put(Tracks(header=Header(capture_ns=now), stamp_ns=now, track_id=np.zeros(0, np.int64),
+                              track_class=np.zeros(0, np.uint8), state=np.zeros((0, 5)), cov=np.zeros((0, 5, 5)),
+                              confirmed=np.zeros(0, bool), last_update_ns=np.zeros(0, np.int64)))
             pub.put(PlanCommand(header=Header(capture_ns=now - 40_000_000), robot_id="bed1",
                                 u0=np.array([speed, speed, 0.0, 0.0]), u_seq=np.zeros((10, 4)),
                                 x_pred=np.zeros((21, 3)), plan_ns=now, valid_until_ns=now + 500_000_000))
