@@ -11,8 +11,12 @@ One Zenoh session (`schemas.bus.Bus`, process "central", source "cl"):
   publishes `PlanCommand` (header.capture_ns = capture stamp of the oldest
   perception data the plan used);
 - watches liveliness: nodes coming and going change coverage, never the
-  process; an exception in one loop iteration is logged and counted, the loop
-  goes on; SIGTERM / SIGINT stop it cleanly.
+  process; where the plan's path over the braking distance runs through space
+  no live node sees, the outgoing command is capped to creep speed
+  (`central_layer.coverage`, `[central.coverage]`; counted in Health as
+  `coverage_creep_plans` / `coverage_creep_ms`); an exception in one loop
+  iteration is logged and counted, the loop goes on; SIGTERM / SIGINT stop it
+  cleanly.
 """
 
 from __future__ import annotations
@@ -61,6 +65,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             planner = _planner(site)
         except Exception as exc:  # the planner is another team's core: perception keeps running without it
             log.error("planner unavailable (%s): publishing tracks only", exc)
+    guard = _coverage_guard(site)
+    wheel_rate = float(min(site.robot.rate_bounds_per_second(site.mpc.t_s)[:2]))
+    cov_counters = {"coverage_creep_plans": 0, "coverage_creep_ms": 0}
+    cov_detail = {"coverage_path": "covered" if guard else "off"}
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
     with Bus(site.zenoh, site=site.site, process="central", source="cl") as bus:
         det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
@@ -111,18 +119,29 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                         humans = loop.humans(loop.cl.tracks_at(now / NS))  # extrapolated to the plan time
                         oldest = loop.oldest_capture(now / NS)
                         u = np.asarray(state.commanded, float)
-                        res = planner.step(now / NS, robot_pose_at(state, now, site.robot), u, humans)
+                        pose = robot_pose_at(state, now, site.robot)
+                        res = planner.step(now / NS, pose, u, humans)
+                        u0 = np.asarray(res.u0, float)
+                        if guard is not None:  # coverage is part of safety: creep where no live node sees the path
+                            verdict = guard.check(pose, res.x_pred, max(np.abs(u0[:2]).max(), np.abs(u[:2]).max()),
+                                                  loop.live_nodes(now / NS))
+                            cov_detail["coverage_path"] = "covered" if verdict.covered else "uncovered"
+                            if not verdict.covered:
+                                u0 = guard.cap(u0, u, plan_period / NS, wheel_rate)
+                                cov_counters["coverage_creep_plans"] += 1
+                                cov_counters["coverage_creep_ms"] += int(min(since_plan, plan_period * 3 // 2) / 1e6)
                         cap = int(oldest * NS) if oldest is not None else int(state.stamp_ns)
                         cmd_pub.put(PlanCommand(
                             header=Header(capture_ns=max(0, cap)), robot_id=robot_id,
-                            u0=np.asarray(res.u0, float), u_seq=np.asarray(res.u_seq, float),
+                            u0=u0, u_seq=np.asarray(res.u_seq, float),
                             x_pred=np.asarray(res.x_pred, float), plan_ns=now,
                             valid_until_ns=now + int(central.command_valid_s * NS), status=str(res.status),
                             solve_ms=max(0.0, float(res.solve_ms)),
                         ))
                 cov = loop.coverage(now / NS)
                 status = "ok" if all(v == "ok" for v in cov.values()) else "degraded"
-                health.tick(status=status, counters=loop.health_counters(), detail=loop.health_detail(now / NS))
+                health.tick(status=status, counters={**loop.health_counters(), **cov_counters},
+                            detail={**loop.health_detail(now / NS), **cov_detail})
             except Exception:  # degrade, never die: one bad iteration is logged and counted
                 errors += 1
                 loop.counters["tick_errors"] = errors
@@ -130,6 +149,16 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             wait_ns = next_pub - time.time_ns()
             stop.wait(min(max(wait_ns / NS, 0.0), 0.005))  # at most 5 ms: frames are acted on promptly
     return 0
+
+
+def _coverage_guard(site):
+    """The coverage guard of `[central.coverage]`, or None when it is switched off."""
+    from central_layer.coverage import CoverageGuard, CoverageMap
+
+    cfg = site.central.coverage
+    if not cfg.enabled:
+        return None
+    return CoverageGuard(CoverageMap.from_site(site), cfg, site.robot.length_m, site.robot.width_m)
 
 
 def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:

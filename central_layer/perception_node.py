@@ -103,6 +103,10 @@ class PerceptionLoop:
             out[n] = "ok" if recent else ("silent" if st.alive else "gone")
         return out
 
+    def live_nodes(self, t_now: float) -> set[str]:
+        """Nodes whose view counts now: liveliness token present and data within node_timeout_s."""
+        return {n for n, st in self.nodes.items() if st.alive and t_now - st.last_arrival <= self.central.node_timeout_s}
+
     def tick(self, t_now: float) -> TrackSet:
         """Process what arrived and return the tracks extrapolated to `t_now` (CL clock, s)."""
         self.counters["ticks"] += 1

@@ -10,7 +10,10 @@ is left behind), and writes a run folder:
 
     DIR/metrics.json     completed, collisions, clearance_min_m, time_s, distance_m,
                          latency_ms_p50/p99 (capture -> command at the bridge),
-                         rejected messages per process, and the other planning metrics
+                         rejected messages per process, and the other planning metrics;
+                         safety: the bridge's separation-monitor interventions by reason
+                         and the time the bed crept for lack of coverage (from the last
+                         Health reports, so up to 1 s short)
     DIR/trajectory.png   the bed's path and the people's, over the hallway
     DIR/logs/<process>.log
 
@@ -100,12 +103,30 @@ def _metrics(rec: Recording, site: SiteConfig, launcher_codes: dict, wall_s: flo
         "exit_codes": launcher_codes,
         "wall_time_s": wall_s,
     }
+    metrics.update(_safety_metrics(rec, site))
     if run:
         extra = run.as_dict()
         for k in ("success", "collisions", "clearance_m", "distance_m", "time_s"):
             extra.pop(k)
         metrics["planning"] = extra
     return metrics
+
+
+def _safety_metrics(rec: Recording, site: SiteConfig) -> dict:
+    """The bridge's separation-monitor interventions (control cycles in which it lowered the
+    speed, by reason) and how long the central layer capped the bed to creep speed because
+    its path ran through space no live edge node saw, from the last Health reports."""
+    bridge = rec.health.get(f"bridge/{site.bridge.robot_id}")
+    central = rec.health.get("central/cl")
+    interventions = {k[len("separation_"):]: int(v) for k, v in (bridge.counters if bridge else {}).items()
+                     if k.startswith("separation_")}
+    creep_ms = central.counters.get("coverage_creep_ms") if central else None
+    return {
+        "separation_interventions": interventions if bridge else None,
+        "separation_intervention_cycles": sum(interventions.values()) if bridge else None,
+        "coverage_creep_s": creep_ms / 1000.0 if creep_ms is not None else None,
+        "coverage_creep_plans": central.counters.get("coverage_creep_plans") if central else None,
+    }
 
 
 def _exists(pid: int) -> bool:

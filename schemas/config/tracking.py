@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from schemas.config.base import Section
+from schemas.config.coverage import CoverageConfig
 
 
 class TrackerConfig(Section):
@@ -174,3 +175,4 @@ class CentralConfig(Section):
         min_length=2,
         description="Robot route waypoints [[x, y], ...] (m): start, goal 1, goal 2.",
     )
+    coverage: CoverageConfig = CoverageConfig()
