@@ -186,3 +186,29 @@ def test_cap_is_finite_or_inf_never_nan_and_keeps_margin_head_on(x, y, yaw, v, v
     cap = monitor(person(x, y, yaw, v)).cap(POSE, np.array([vx, vy]), T0)
     assert not math.isnan(cap.speed_mps) and cap.speed_mps >= 0.0
     assert cap.closing_mps >= 0.0
+
+
+def test_controller_follows_a_falling_cap_at_the_rate_limit():
+    from app_layer.watchdog import BridgeController
+
+    bridge = BridgeConfig()
+    ctrl = BridgeController.from_config(bridge)
+    mon = SeparationMonitor(CFG, L, W)
+    ctrl.command(np.array([0.6, 0.6, 0.1, 0.1]), valid_until_t=100.0, now=0.0)
+    t, dt = 0.0, 0.02
+    ctrl.step(t)
+    for _ in range(40):  # up to 0.6 m/s
+        t += dt
+        ctrl.command(np.array([0.6, 0.6, 0.1, 0.1]), valid_until_t=100.0, now=t)
+        ctrl.step(t)
+    assert ctrl.u[0] == pytest.approx(0.6)
+    cap = SeparationCap(0.0, "near", 0.1, 1.0)
+    speeds = []
+    for _ in range(40):
+        t += dt
+        ctrl.command(np.array([0.6, 0.6, 0.1, 0.1]), valid_until_t=100.0, now=t)
+        speeds.append(ctrl.step(t, shape=lambda u: mon.limit(u, cap))[0])
+    steps = -np.diff([0.6, *speeds])
+    assert np.all(steps <= bridge.rate_limit[0] * dt + 1e-12)  # never a step
+    assert speeds[-1] == 0.0 and ctrl.u[2] == pytest.approx(0.1)  # stopped, steering kept
+    assert mon.interventions["near"] == 40

@@ -88,3 +88,19 @@ def test_config_names_a_bad_key():
         load_site(REPO / "deploy" / "site.toml", ["central.coverage.creep_speed=0.1"])
     with pytest.raises(ValueError, match="view_heights_m"):
         CoverageConfig(view_heights_m=(5.0,))
+
+
+def test_live_nodes_need_a_liveliness_token_and_recent_data():
+    from central_layer.perception_node import PerceptionLoop
+
+    loop = PerceptionLoop(SITE)
+    timeout = SITE.central.node_timeout_s
+    loop.nodes["isn1"].last_arrival = 10.0  # as on_detections records a frame's arrival
+    loop.nodes["isn2"].last_arrival = 10.0
+    assert loop.live_nodes(10.1) == set()  # no token seen yet
+    loop.on_alive("edge/isn1", True)
+    loop.on_alive("edge/isn2", True)
+    assert loop.live_nodes(10.1) == BOTH
+    loop.on_alive("edge/isn1", False)  # killed: its token goes with its link
+    assert loop.live_nodes(10.1) == {"isn2"}
+    assert loop.live_nodes(10.0 + timeout + 0.01) == set()  # silent past the node timeout
