@@ -136,7 +136,8 @@ class BridgeNode:
         tracks, self._tracks = self._tracks, None
         if tracks is not None:
             try:
-                self.monitor.update_tracks(tracks.stamp_ns, tracks.state, tracks.track_class, tracks.confirmed)
+                self.monitor.update_tracks(tracks.stamp_ns, tracks.state, tracks.track_class, tracks.confirmed,
+                                           tracks.cov)
             except ValueError as exc:  # shapes the codec let through but the monitor can not use
                 self.counters["tracks_unusable"] += 1
                 log.warning("unusable tracks: %s", exc)
@@ -145,7 +146,7 @@ class BridgeNode:
         # direction the followed command drives the CG in (used while the bed stands)
         travel = None if target is None else kinematics.derivatives(pose, target, self.site.robot.l_f,
                                                                      self.site.robot.l_r)[:2]
-        return self.monitor.cap(pose, np.asarray(fb.velocity, float)[:2], now_ns, travel_dir=travel)
+        return self.monitor.cap(pose, np.asarray(fb.velocity, float), now_ns, travel_dir=travel)
 
     def request_estop(self, latch: bool) -> None:
         self._estop_request = latch

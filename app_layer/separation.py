@@ -9,12 +9,19 @@ person's CVTR row ``[x, y, yaw, v, omega]`` extrapolated at constant velocity
 from the tracks' stamp to now:
 
     p_j  = [x, y] + v [cos yaw, sin yaw] (t_now - t_stamp)
-    d_j  = dist(robot rectangle, p_j) - r               border-to-border gap [m]
+    r_j  = r + min(n_sigma sqrt(lambda_max(P_xy,j)), max_uncertainty)   disc radius, with the
+                                                        track's position uncertainty when given
+    d_j  = dist(robot rectangle, p_j) - r_j             border-to-border gap [m]
     n_j  = (p_j - q_j) / |p_j - q_j|                    q_j: closest rectangle border point
     c_j  = max(0, -v_p,j . n_j)                         the person's closing speed [m/s]
-    k_j  = max(0, e . n_j)                              e: the bed's unit direction of travel
+    k_j  = min(max(0, (v + omega x (q_j - P)) . n_j) / |v|, K_MAX)
 
-(k_j = 1 when the bed stands and no direction is known: any direction.)
+k_j is the speed at which the bed's border point q_j approaches the person per
+unit of bed speed (v the bed's CG velocity, omega its yaw rate, P its CG;
+scaling both wheel speeds by one factor scales v and omega alike); without a
+yaw rate k_j = max(0, e . n_j), e = v / |v|. While the bed stands (|v| below
+STANDSTILL_MPS) its commanded direction of travel e is used, and with none
+known k_j = 1 (any direction).
 
 Stopping condition: over the reaction time T_r the bed keeps its speed v, then
 brakes at a; in that time the person keeps closing at c_j. The gap left when
@@ -51,6 +58,7 @@ from schemas.config.separation import SeparationConfig
 
 PERSON = 0  # Tracks.PERSON
 STANDSTILL_MPS = 0.02  # below this measured CG speed the direction of travel is unknown
+K_MAX = 3.0  # bound of k_j (a border point of the 2.6 m bed turning on the spot: ~2.2)
 NS = 1e-9
 
 REASONS = ("clear", "near", "stale", "dead", "disabled")
@@ -79,12 +87,14 @@ class SeparationMonitor:
         self._stamp_ns: int | None = None
         self._pos = np.zeros((0, 2))  # (P, 2) person positions at the stamp
         self._vel = np.zeros((0, 2))  # (P, 2) person velocities (world)
+        self._radius = np.zeros(0)  # (P,) disc radii (person + position uncertainty)
 
     # -- inputs ---------------------------------------------------------------------
     def update_tracks(self, stamp_ns: int, state: np.ndarray, track_class: np.ndarray,
-                      confirmed: np.ndarray) -> None:
+                      confirmed: np.ndarray, cov: np.ndarray | None = None) -> None:
         """state (K, 5) CVTR rows [x, y, yaw, v, omega] valid at stamp_ns (Tracks message fields);
-        only PERSON tracks (class 0) count; unconfirmed tracks count too (safety)."""
+        only PERSON tracks (class 0) count; unconfirmed tracks count too (safety).
+        cov (K, 5, 5) optional: the tracks' covariances; their position block widens the discs."""
         st = np.asarray(state, dtype=float).reshape(-1, 5) if np.size(state) else np.zeros((0, 5))
         cls = np.asarray(track_class).reshape(-1)
         conf = np.asarray(confirmed).reshape(-1)
@@ -94,18 +104,30 @@ class SeparationMonitor:
             )
         if not np.all(np.isfinite(st)):
             raise ValueError("tracks: state must be finite")
+        extra = np.zeros(len(st))
+        if cov is not None:
+            c = np.asarray(cov, dtype=float)
+            if c.shape != (len(st), 5, 5) or not np.all(np.isfinite(c)):
+                raise ValueError(f"tracks: cov must be finite with shape ({len(st)}, 5, 5), got {c.shape}")
+            # largest eigenvalue of the symmetric 2x2 position block: m + sqrt(((a - b)/2)^2 + o^2)
+            a, b, o = c[:, 0, 0], c[:, 1, 1], 0.5 * (c[:, 0, 1] + c[:, 1, 0])
+            lam = 0.5 * (a + b) + np.sqrt((0.5 * (a - b)) ** 2 + o**2)
+            extra = np.minimum(self.cfg.uncertainty_sigmas * np.sqrt(np.maximum(lam, 0.0)),
+                               self.cfg.max_uncertainty_m)
         if self._stamp_ns is not None and int(stamp_ns) < self._stamp_ns:
             return  # an older message arriving late never replaces newer tracks
-        people = st[cls == PERSON]
+        is_person = cls == PERSON
+        people = st[is_person]
         self._stamp_ns = int(stamp_ns)
         self._pos = people[:, 0:2].copy()
         self._vel = people[:, 3:4] * np.stack([np.cos(people[:, 2]), np.sin(people[:, 2])], 1)
+        self._radius = self.cfg.person_radius_m + extra[is_person]
 
     # -- verdict --------------------------------------------------------------------
     def cap(self, robot_pose: np.ndarray, robot_velocity: np.ndarray, now_ns: int,
             travel_dir: np.ndarray | None = None) -> SeparationCap:
         """robot_pose (3,) [X, Y, psi]; robot_velocity (2,) world-frame CG velocity [m/s]
-        (a (3,) [vx, vy, psi_dot] is accepted too). People are extrapolated from stamp_ns
+        or (3,) [vx, vy, psi_dot] (the yaw rate then counts for the border points). People are extrapolated from stamp_ns
         to now_ns (constant velocity); the cap is the largest speed from which braking at
         decel after reaction_time keeps margin_m to every person (module docstring).
         travel_dir (2,): world direction the bed is commanded to move, used while it
@@ -119,15 +141,17 @@ class SeparationMonitor:
         if age_s > cfg.dead_after_s:
             return SeparationCap(0.0, "dead", math.inf, 0.0)
         pose = np.asarray(robot_pose, dtype=float)[:3]
-        vel = np.asarray(robot_velocity, dtype=float)[:2]
-        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))):
+        vel_in = np.asarray(robot_velocity, dtype=float).reshape(-1)
+        vel = vel_in[:2]
+        omega = float(vel_in[2]) if len(vel_in) >= 3 else 0.0
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(vel_in))):
             return SeparationCap(0.0, "dead", math.inf, 0.0)  # no trustworthy own state: stand
         speed, nearest, closing = math.inf, math.inf, 0.0
         if len(self._pos):
             # p_j = p_j(stamp) + v_j (t_now - t_stamp)   (P, 2)
             p = self._pos + self._vel * max(age_s, 0.0)
             q, dist = rect_point_closest(pose, self.length, self.width, p)
-            gap = dist - cfg.person_radius_m  # d_j (P,)
+            gap = dist - self._radius  # d_j (P,)
             rel = p - q
             norm = np.linalg.norm(rel, axis=1)
             # n_j points from the bed to the person; inside the rectangle: from the CG
@@ -137,15 +161,19 @@ class SeparationMonitor:
             n = rel / norm[:, None]
             c = np.maximum(0.0, -np.einsum("pi,pi->p", self._vel, n))  # c_j (P,)
             v_norm = float(np.hypot(vel[0], vel[1]))
-            e = None
             if v_norm >= STANDSTILL_MPS:
-                e = vel / v_norm
-            elif travel_dir is not None:
-                td = np.asarray(travel_dir, dtype=float)[:2]
-                td_norm = float(np.hypot(td[0], td[1]))
-                if np.isfinite(td_norm) and td_norm > 1e-9:
-                    e = td / td_norm
-            k = np.ones(len(p)) if e is None else np.maximum(0.0, n @ e)  # k_j (P,)
+                # border point velocity v + omega x (q - P), per unit of bed speed   (P, 2)
+                arm = q - pose[:2]
+                v_q = (vel[None, :] + omega * np.stack([-arm[:, 1], arm[:, 0]], 1)) / v_norm
+                k = np.minimum(np.maximum(0.0, np.einsum("pi,pi->p", v_q, n)), K_MAX)  # k_j (P,)
+            else:
+                e = None
+                if travel_dir is not None:
+                    td = np.asarray(travel_dir, dtype=float)[:2]
+                    td_norm = float(np.hypot(td[0], td[1]))
+                    if np.isfinite(td_norm) and td_norm > 1e-9:
+                        e = td / td_norm
+                k = np.ones(len(p)) if e is None else np.maximum(0.0, n @ e)
             t_r, a = cfg.reaction_time_s, cfg.decel_mps2
             # D_j = d_j - m - c_j T_r, A_j = k_j/(2a), B_j = k_j T_r + c_j/a
             big_d = gap - cfg.margin_m - c * t_r

@@ -212,3 +212,29 @@ def test_controller_follows_a_falling_cap_at_the_rate_limit():
     assert np.all(steps <= bridge.rate_limit[0] * dt + 1e-12)  # never a step
     assert speeds[-1] == 0.0 and ctrl.u[2] == pytest.approx(0.1)  # stopped, steering kept
     assert mon.interventions["near"] == 40
+
+
+def test_position_uncertainty_widens_the_disc_up_to_a_bound():
+    rows = person(4.3, 0.0)
+    sure = monitor(rows).cap(POSE, FWD, T0)
+    mon = SeparationMonitor(CFG, L, W)
+    cov = np.eye(5)[None] * 0.1**2  # sigma 0.1 m
+    mon.update_tracks(T0, rows, np.zeros(1, np.uint8), np.ones(1, bool), cov)
+    unsure = mon.cap(POSE, FWD, T0)
+    assert unsure.nearest_m == pytest.approx(sure.nearest_m - CFG.uncertainty_sigmas * 0.1)
+    assert unsure.speed_mps < sure.speed_mps
+    mon.update_tracks(T0 + 1, rows, np.zeros(1, np.uint8), np.ones(1, bool), np.eye(5)[None] * 100.0)
+    assert mon.cap(POSE, FWD, T0 + 1).nearest_m == pytest.approx(sure.nearest_m - CFG.max_uncertainty_m)
+    with pytest.raises(ValueError, match="cov"):
+        mon.update_tracks(T0 + 2, rows, np.zeros(1, np.uint8), np.ones(1, bool), np.zeros((1, 2, 2)))
+
+
+def test_turning_bed_border_point_approach_counts():
+    # person level with the bed's front-left corner, 0.5 m to its left; the bed drives forward slowly
+    rows = person(1.3, 0.5 + 0.5 + CFG.person_radius_m)
+    straight = monitor(rows).cap(POSE, np.array([0.3, 0.0, 0.0]), T0)
+    assert straight.speed_mps == math.inf  # moving past them, not towards them
+    turning = monitor(rows).cap(POSE, np.array([0.3, 0.0, 0.25]), T0)  # yawing left: the front swings at them
+    assert math.isfinite(turning.speed_mps)
+    away = monitor(rows).cap(POSE, np.array([0.3, 0.0, -0.25]), T0)  # yawing right: the front swings away
+    assert away.speed_mps == math.inf

@@ -126,7 +126,7 @@ def test_person_in_front_caps_the_measured_speed_and_the_bed_stops_with_margin(r
     states, site, stats = _run(router_port, tmp_path, person_x=float(person[0, 0]), tracks_for_s=60, seconds=9.0)
     sep, robot = site.bridge.separation, site.robot
     gap = np.array([rect_point_distance(s.pose, robot.length_m, robot.width_m, person)[0] for s in states])
-    gap -= sep.person_radius_m
+    gap -= sep.person_radius_m + min(sep.uncertainty_sigmas * 0.1, sep.max_uncertainty_m)  # the tracks' sigma: 0.1 m
     speed = np.array([float(np.max(np.abs(s.wheel_speed))) for s in states])
     print(f"\nperson 3.0 m ahead, command {SPEED} m/s: peak measured speed {speed.max():.2f} m/s, "
           f"final gap {gap[-1]:.3f} m (margin {sep.margin_m} m), final speed {speed[-1]:.3f} m/s, "
@@ -135,7 +135,7 @@ def test_person_in_front_caps_the_measured_speed_and_the_bed_stops_with_margin(r
     # stopped before the person, not short of them by much, and never inside the margin
     assert float(np.max(np.abs(states[-1].commanded[:2]))) < 0.01 and speed[-1] < 0.03
     assert gap.min() >= sep.margin_m - 0.03
-    assert gap[-1] < sep.margin_m + 0.25
+    assert gap[-1] < sep.margin_m + 0.1
     assert stats["counters"].get("separation_near", 0) > 50
     # the cap was followed while closing: the commanded wheel speed never exceeds the cap the gap allows
     # (head-on, standing person: v = 2D / (T_r + sqrt(T_r^2 + 2D/a)), D = gap - margin); the measured

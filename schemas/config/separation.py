@@ -36,6 +36,13 @@ class SeparationConfig(Section):
     creep_mps: float = Field(
         0.15, ge=0, le=1.0, description="Wheel-speed cap while the tracks are stale [m/s]."
     )
+    uncertainty_sigmas: float = Field(
+        2.0, ge=0, le=5.0,
+        description="A track's disc is widened by this many standard deviations of its position [-].",
+    )
+    max_uncertainty_m: float = Field(
+        0.5, ge=0, le=3.0, description="Upper bound of that widening (a coasting track's grows without bound) [m]."
+    )
     stale_after_s: float = Field(
         0.5, gt=0, le=10.0, description="Tracks older than this: the cap falls to creep_mps [s]."
     )
