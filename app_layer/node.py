@@ -129,15 +129,16 @@ class BridgeNode:
             with self._inbox_lock:
                 self.gate_rejected["tracks_unauthorised_source"] += 1
             return
-        self._tracks = msg  # latest wins; consumed by the control loop
+        self._tracks = (msg, time.time_ns())  # latest wins; consumed by the control loop
 
     def _separation(self, now_ns: int) -> SeparationCap:
         """The monitor's cap now, from the latest Tracks and the driver's own pose/velocity."""
-        tracks, self._tracks = self._tracks, None
-        if tracks is not None:
+        latest, self._tracks = self._tracks, None
+        if latest is not None:
+            tracks, recv_ns = latest
             try:
                 self.monitor.update_tracks(tracks.stamp_ns, tracks.state, tracks.track_class, tracks.confirmed,
-                                           tracks.cov)
+                                           tracks.cov, received_ns=recv_ns)
             except ValueError as exc:  # shapes the codec let through but the monitor can not use
                 self.counters["tracks_unusable"] += 1
                 log.warning("unusable tracks: %s", exc)

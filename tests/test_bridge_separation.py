@@ -238,3 +238,12 @@ def test_turning_bed_border_point_approach_counts():
     assert math.isfinite(turning.speed_mps)
     away = monitor(rows).cap(POSE, np.array([0.3, 0.0, -0.25]), T0)  # yawing right: the front swings away
     assert away.speed_mps == math.inf
+
+
+def test_tracks_stamped_ahead_of_the_bridge_clock_still_go_stale():
+    mon = SeparationMonitor(CFG, L, W)
+    ahead = T0 + 10 * NS  # the central layer's clock runs 10 s ahead
+    mon.update_tracks(ahead, np.zeros((0, 5)), np.zeros(0, np.uint8), np.zeros(0, bool), received_ns=T0)
+    assert mon.cap(POSE, FWD, T0 + NS // 10).reason == "clear"
+    assert mon.cap(POSE, FWD, T0 + int((CFG.stale_after_s + 0.1) * NS)).reason == "stale"
+    assert mon.cap(POSE, FWD, T0 + int((CFG.dead_after_s + 0.1) * NS)).reason == "dead"
