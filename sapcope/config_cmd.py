@@ -1,5 +1,9 @@
 """`sapcope config check FILE [--set section.key=value ...]`: validate a site
-config and print a short summary. Exits 2 naming every bad key."""
+config and print a short summary. Exits 2 naming every bad key.
+
+`sapcope config coverage FILE [--png PATH]`: which floor each edge node sees
+(`[central.coverage]`, `central_layer.coverage`), per node and alone, the free
+floor no node sees, and optionally a map of it."""
 
 from __future__ import annotations
 
@@ -25,6 +29,57 @@ def summary(site: SiteConfig) -> str:
     return "\n".join(lines)
 
 
+def coverage_report(site: SiteConfig, png: str | None = None) -> str:
+    """Shares of the free floor each node sees (and alone); a PNG map if asked."""
+    import numpy as np
+
+    from central_layer.coverage import CoverageMap
+
+    cmap = CoverageMap.from_site(site)
+    free = cmap.free
+    n_free = int(free.sum())
+    area = cmap.cell**2
+    lines = [f"free floor {n_free * area:.1f} m^2 in {cmap.cell} m cells (seen: {site.central.coverage.view_heights_m} m "
+             f"above the floor in an image, no wall between)"]
+    for k, node in enumerate(cmap.node_ids):
+        seen, alone = int((cmap.seen[k] & free).sum()), int(cmap.only_seen_by(node).sum())
+        lines.append(f"  node {node}: sees {seen * area:.1f} m^2 ({100 * seen / n_free:.0f} %), "
+                     f"alone {alone * area:.1f} m^2 ({100 * alone / n_free:.0f} %)")
+    unseen = int((free & ~cmap.seen.any(0)).sum())
+    lines.append(f"  seen by no node: {unseen * area:.1f} m^2 ({100 * unseen / n_free:.0f} %)")
+    if png:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.colors import ListedColormap
+
+        count = cmap.seen.sum(0)
+        code = np.where(~free, np.nan, np.where(count >= 2, len(cmap.node_ids) + 1.0, 0.0))
+        for k in range(len(cmap.node_ids)):
+            code = np.where(free & (count == 1) & cmap.seen[k], k + 1.0, code)
+        ny, nx = free.shape
+        extent = [cmap.origin[0], cmap.origin[0] + nx * cmap.cell, cmap.origin[1], cmap.origin[1] + ny * cmap.cell]
+        colours = ["#d62728", *plt.get_cmap("tab10").colors[: len(cmap.node_ids)], "#7f7f7f"]
+        fig, ax = plt.subplots(figsize=(7, 5))
+        ax.imshow(code, origin="lower", extent=extent, cmap=ListedColormap(colours), vmin=-0.5,
+                  vmax=len(colours) - 0.5, interpolation="nearest")
+        for node in site.nodes:
+            for cam in node.cameras:
+                ax.plot(cam.position[0], cam.position[1], "k^", ms=6)
+        labels = ["no node", *[f"{n} only" for n in cmap.node_ids], "2+ nodes"]
+        ax.legend(handles=[plt.Rectangle((0, 0), 1, 1, color=c) for c in colours], labels=labels, loc="upper left")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"site {site.site}: floor seen by the edge nodes' cameras (^)")
+        fig.tight_layout()
+        fig.savefig(png, dpi=120)
+        plt.close(fig)
+        lines.append(f"  map: {png}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="sapcope config", description=__doc__)
     sub = parser.add_subparsers(dest="action", required=True)
@@ -32,8 +87,15 @@ def main(argv: list[str]) -> int:
     check.add_argument("file")
     check.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a value, e.g. --set mpc.n_p=30 (TOML syntax)")
+    cov = sub.add_parser("coverage", help="which floor each edge node sees (coverage is part of safety)")
+    cov.add_argument("file")
+    cov.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value")
+    cov.add_argument("--png", default=None, metavar="PATH", help="write a map of the coverage here")
     args = parser.parse_args(argv)
     site = load_site(args.file, args.set)  # ConfigError -> exit 2 via the CLI
+    if args.action == "coverage":
+        print(coverage_report(site, args.png))
+        return 0
     print(summary(site))
     print("ok")
     return 0

@@ -104,3 +104,13 @@ def test_live_nodes_need_a_liveliness_token_and_recent_data():
     loop.on_alive("edge/isn1", False)  # killed: its token goes with its link
     assert loop.live_nodes(10.1) == {"isn2"}
     assert loop.live_nodes(10.0 + timeout + 0.01) == set()  # silent past the node timeout
+
+
+def test_config_coverage_command_reports_and_draws(tmp_path, capsys):
+    from sapcope import config_cmd
+
+    png = tmp_path / "coverage.png"
+    assert config_cmd.main(["coverage", str(REPO / "deploy" / "site.toml"), "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "node isn1: sees" in out and "node isn2: sees" in out and "seen by no node: 0.0 m^2" in out
+    assert png.stat().st_size > 10_000
