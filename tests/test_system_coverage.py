@@ -7,7 +7,8 @@ live node sees: after the cap has had time to act (loss detection + one plan +
 the ramp from the speed at the kill to creep at the wheel rate limit) the
 bed's speed stays at or below the configured creep speed while its footprint
 is in the lost node's area, it still makes progress, and the central layer's
-Health counts the creep time.
+Health counts the creep time. Restarted, the node's area is seen again and
+the bed leaves creep speed.
 """
 
 from __future__ import annotations
@@ -60,8 +61,9 @@ def test_edge_node_killed_the_bed_creeps_through_its_area(tmp_path: Path) -> Non
         cmap = CoverageMap.from_site(site)
         body = footprint_border_points(robot.length_m, robot.width_m, cmap.cell)
         wheel_rate = min(site.bridge.rate_limit[:2])
-        # liveliness loss (a link drop: ~ms) + one plan period + the bridge's ramp + 20 Hz state sampling
-        settle = 0.1 + 1.5 / site.central.planner_rate_hz + (v_kill - cfg.creep_mps) / wheel_rate + 0.1
+        # liveliness loss (a link drop: ~ms) + one plan period + the bridge's ramp + 20 Hz state sampling,
+        # + 0.25 s for scheduling on a loaded machine (measured: 0.44-0.49 s in all, the bound ~0.8 s)
+        settle = 0.1 + 1.5 / site.central.planner_rate_hz + (v_kill - cfg.creep_mps) / wheel_rate + 0.1 + 0.25
         after = _states_since(system, killed)
         in_lost_area = [(t, s) for t, s in after
                         if not cmap.covered(to_world(np.asarray(s.pose), body), {"isn2"}).all()]
@@ -84,3 +86,17 @@ def test_edge_node_killed_the_bed_creeps_through_its_area(tmp_path: Path) -> Non
         assert travelled > 0.2, "the bed stopped instead of creeping"
         assert central.counters["coverage_creep_ms"] >= 3000 and central.detail["coverage_path"] == "uncovered"
         assert central.detail["node/isn1"] == "gone"
+
+        # the node comes back: its area is seen again and the bed leaves creep speed
+        system.restart("edge-isn1")
+        restarted = time.monotonic()
+        deadline = restarted + 40
+        while time.monotonic() < deadline:
+            system.poll()
+            states = _states_since(system, time.monotonic() - 0.3)
+            if states and all(_speed(s) >= cfg.creep_mps + 0.1 for _, s in states):
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError("the bed stayed at creep speed after isn1 came back")
+        print(f"isn1 restarted: above creep again after {time.monotonic() - restarted:.1f} s")
