@@ -17,9 +17,10 @@ from the tracks' stamp to now:
     k_j  = min(max(0, (v + omega x (q_j - P)) . n_j) / |v|, K_MAX)
 
 k_j is the speed at which the bed's border point q_j approaches the person per
-unit of bed speed (v the bed's CG velocity, omega its yaw rate, P its CG;
-scaling both wheel speeds by one factor scales v and omega alike); without a
-yaw rate k_j = max(0, e . n_j), e = v / |v|. While the bed stands (|v| below
+unit of CG speed (v the bed's CG velocity, omega its yaw rate, P its CG;
+scaling both wheel speeds by one factor scales v and omega alike, and
+|v| <= max(|v_f|, |v_r|), so per unit of wheel speed this is conservative);
+without a yaw rate k_j = max(0, e . n_j), e = v / |v|. While the bed stands (|v| below
 STANDSTILL_MPS) its commanded direction of travel e is used, and with none
 known k_j = 1 (any direction).
 
@@ -33,7 +34,8 @@ i.e. with D_j = d_j - m - c_j T_r, A_j = k_j / (2 a), B_j = k_j T_r + c_j / a:
 
     A_j v^2 + B_j v - D_j <= 0   =>   v <= v_j = 2 D_j / (B_j + sqrt(B_j^2 + 4 A_j D_j))
 
-(the cancellation-free root; D_j < 0 gives v_j = 0, A_j = B_j = 0 gives no cap).
+(the cancellation-free root). A_j = B_j = 0 (neither the bed nor the person
+closes, however near they are) gives no cap; otherwise D_j <= 0 gives v_j = 0.
 The cap is min_j v_j. A person who walks into a bed that stands is not the
 bed's contact; one behind the bed walking away (k_j = c_j = 0) does not cap.
 
@@ -59,7 +61,7 @@ from schemas.config.separation import SeparationConfig
 
 PERSON = 0  # Tracks.PERSON
 STANDSTILL_MPS = 0.02  # below this measured CG speed the direction of travel is unknown
-K_MAX = 3.0  # bound of k_j (a border point of the 2.6 m bed turning on the spot: ~2.2)
+K_MAX = 3.0  # bound of k_j, which grows without bound as the bed turns on the spot (|v| -> 0)
 NS = 1e-9
 
 REASONS = ("clear", "near", "stale", "dead", "disabled")
@@ -185,10 +187,10 @@ class SeparationMonitor:
             big_d = gap - cfg.margin_m - c * t_r
             big_a = k / (2.0 * a)
             big_b = k * t_r + c / a
-            # v_j = 2 D_j / (B_j + sqrt(B_j^2 + 4 A_j D_j)); D_j < 0 -> 0; A_j = B_j = 0 -> inf
+            # v_j = 2 D_j / (B_j + sqrt(B_j^2 + 4 A_j D_j)); A_j = B_j = 0 -> inf; else D_j <= 0 -> 0
             den = big_b + np.sqrt(big_b**2 + 4.0 * big_a * np.maximum(big_d, 0.0))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                v_j = np.where(big_d <= 0.0, 0.0, np.where(den > 0.0, 2.0 * big_d / den, np.inf))
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # B_j tiny: v_j -> inf
+                v_j = np.where(big_b <= 0.0, np.inf, np.where(big_d <= 0.0, 0.0, 2.0 * big_d / den))
             j = int(np.argmin(v_j))
             speed = float(v_j[j])
             i_near = int(np.argmin(gap))

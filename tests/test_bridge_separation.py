@@ -247,3 +247,12 @@ def test_tracks_stamped_ahead_of_the_bridge_clock_still_go_stale():
     assert mon.cap(POSE, FWD, T0 + NS // 10).reason == "clear"
     assert mon.cap(POSE, FWD, T0 + int((CFG.stale_after_s + 0.1) * NS)).reason == "stale"
     assert mon.cap(POSE, FWD, T0 + int((CFG.dead_after_s + 0.1) * NS)).reason == "dead"
+
+
+def test_someone_close_behind_a_bed_driving_away_does_not_stop_it():
+    # within the margin of the rear face, standing: the bed driving forward moves away from them
+    rows = person(-1.3 - CFG.person_radius_m - 0.05, 0.0)
+    mon = monitor(rows)
+    assert mon.cap(POSE, FWD, T0).speed_mps == math.inf
+    assert mon.cap(POSE, np.zeros(2), T0, travel_dir=np.array([1.0, 0.0])).speed_mps == math.inf
+    assert mon.cap(POSE, -FWD, T0).speed_mps == 0.0  # reversing into them
