@@ -138,7 +138,7 @@ class BridgeNode:
             tracks, recv_ns = latest
             try:
                 self.monitor.update_tracks(tracks.stamp_ns, tracks.state, tracks.track_class, tracks.confirmed,
-                                           tracks.cov, received_ns=recv_ns)
+                                           tracks.cov, received_ns=recv_ns, capture_ns=tracks.header.capture_ns)
             except ValueError as exc:  # shapes the codec let through but the monitor can not use
                 self.counters["tracks_unusable"] += 1
                 log.warning("unusable tracks: %s", exc)

@@ -39,9 +39,12 @@ closes, however near they are) gives no cap; otherwise D_j <= 0 gives v_j = 0.
 The cap is min_j v_j. A person who walks into a bed that stands is not the
 bed's contact; one behind the bed walking away (k_j = c_j = 0) does not cap.
 
-Track age a_t = max(t_now - t_stamp, t_now - t_received) (the arrival time
-guards against stamps from a clock that runs ahead): a_t > stale_after:
-cap <= creep ("stale"); a_t > dead_after or no tracks ever: cap = 0 ("dead").
+Track age a_t = max(t_now - t_stamp, t_now - t_received, t_now - t_capture - L)
+(the arrival time guards against stamps from a clock that runs ahead; the
+capture stamp of the data the tracks rest on, less the allowed perception
+latency L = data_latency_s, against a central layer that keeps publishing
+tracks no sensor backs any more): a_t > stale_after: cap <= creep ("stale");
+a_t > dead_after or no tracks ever: cap = 0 ("dead").
 
 The bed's wheel speeds bound its CG speed (the CG lies between the wheels on a
 rigid body: |v_CG| <= max(|v_f|, |v_r|)), so the cap is applied to the wheel
@@ -89,6 +92,7 @@ class SeparationMonitor:
         self.interventions: dict[str, int] = collections.Counter()
         self._stamp_ns: int | None = None
         self._received_ns: int | None = None
+        self._capture_ns: int | None = None
         self._pos = np.zeros((0, 2))  # (P, 2) person positions at the stamp
         self._vel = np.zeros((0, 2))  # (P, 2) person velocities (world)
         self._radius = np.zeros(0)  # (P,) disc radii (person + position uncertainty)
@@ -96,11 +100,13 @@ class SeparationMonitor:
     # -- inputs ---------------------------------------------------------------------
     def update_tracks(self, stamp_ns: int, state: np.ndarray, track_class: np.ndarray,
                       confirmed: np.ndarray, cov: np.ndarray | None = None,
-                      received_ns: int | None = None) -> None:
+                      received_ns: int | None = None, capture_ns: int | None = None) -> None:
         """state (K, 5) CVTR rows [x, y, yaw, v, omega] valid at stamp_ns (Tracks message fields);
         only PERSON tracks (class 0) count; unconfirmed tracks count too (safety).
         cov (K, 5, 5) optional: the tracks' covariances; their position block widens the discs.
-        received_ns optional: when the message arrived (same clock as cap's now_ns)."""
+        received_ns optional: when the message arrived (same clock as cap's now_ns).
+        capture_ns optional: capture stamp of the data the tracks rest on (Tracks.header.capture_ns;
+        0 = none ever)."""
         st = np.asarray(state, dtype=float).reshape(-1, 5) if np.size(state) else np.zeros((0, 5))
         cls = np.asarray(track_class).reshape(-1)
         conf = np.asarray(confirmed).reshape(-1)
@@ -126,6 +132,7 @@ class SeparationMonitor:
         people = st[is_person]
         self._stamp_ns = int(stamp_ns)
         self._received_ns = int(stamp_ns) if received_ns is None else int(received_ns)
+        self._capture_ns = None if capture_ns is None else int(capture_ns)
         self._pos = people[:, 0:2].copy()
         self._vel = people[:, 3:4] * np.stack([np.cos(people[:, 2]), np.sin(people[:, 2])], 1)
         self._radius = self.cfg.person_radius_m + extra[is_person]
@@ -146,6 +153,8 @@ class SeparationMonitor:
             return SeparationCap(0.0, "dead", math.inf, 0.0)
         age_s = (int(now_ns) - self._stamp_ns) * NS  # extrapolation span of the people
         fresh_s = max(age_s, (int(now_ns) - self._received_ns) * NS)  # staleness
+        if self._capture_ns is not None:
+            fresh_s = max(fresh_s, (int(now_ns) - self._capture_ns) * NS - cfg.data_latency_s)
         if fresh_s > cfg.dead_after_s:
             return SeparationCap(0.0, "dead", math.inf, 0.0)
         pose = np.asarray(robot_pose, dtype=float)[:3]

@@ -101,7 +101,9 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                     last_ts = ts
                     fields = loop.tracks_fields(ts)
                     oldest = loop.oldest_capture(now / NS)
-                    cap = int(oldest * NS) if oldest is not None else now
+                    if oldest is None:  # no node sending: the tracks rest on the last data ever received (0: none)
+                        oldest = loop.newest_capture()
+                    cap = int(oldest * NS) if oldest is not None else 0
                     tracks_pub.put(Tracks(header=Header(capture_ns=max(0, cap)), **fields))
                 # Plan as soon as every sending node has delivered a frame newer
                 # than the last plan (the nodes capture on a common time grid,

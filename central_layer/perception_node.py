@@ -142,6 +142,13 @@ class PerceptionLoop:
                 caps.append(self.cl.clock.correct(n, st.last_capture) if isinstance(self.cl, Tracker) else st.last_capture)
         return min(caps) if caps else None
 
+    def newest_capture(self) -> float | None:
+        """Capture time (CL clock, s) of the newest frame received from any node, None if none yet
+        (what tracks rest on when no node is sending any more)."""
+        caps = [self.cl.clock.correct(n, st.last_capture) if isinstance(self.cl, Tracker) else st.last_capture
+                for n, st in self.nodes.items() if st.frames]
+        return max(caps) if caps else None
+
     def all_sending_since(self, t_s: float, t_now: float) -> bool:
         """True if every node that is sending (arrival within node_timeout_s)
         delivered a frame after ``t_s``, and at least one node is sending."""

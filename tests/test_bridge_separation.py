@@ -256,3 +256,20 @@ def test_someone_close_behind_a_bed_driving_away_does_not_stop_it():
     assert mon.cap(POSE, FWD, T0).speed_mps == math.inf
     assert mon.cap(POSE, np.zeros(2), T0, travel_dir=np.array([1.0, 0.0])).speed_mps == math.inf
     assert mon.cap(POSE, -FWD, T0).speed_mps == 0.0  # reversing into them
+
+
+def test_tracks_no_sensor_backs_go_stale_then_dead():
+    mon = SeparationMonitor(CFG, L, W)
+    empty = (np.zeros((0, 5)), np.zeros(0, np.uint8), np.zeros(0, bool))
+    last_data = T0 - int(0.2 * NS)  # normal perception latency: fresh
+    mon.update_tracks(T0, *empty, capture_ns=last_data)
+    assert mon.cap(POSE, FWD, T0).reason == "clear"
+    # the central layer keeps publishing fresh-stamped tracks, but no node has sent for a while
+    t = T0 + int((CFG.data_latency_s + CFG.stale_after_s) * NS)
+    mon.update_tracks(t, *empty, capture_ns=last_data)
+    assert mon.cap(POSE, FWD, t).reason == "stale"
+    t = T0 + int((CFG.data_latency_s + CFG.dead_after_s) * NS)
+    mon.update_tracks(t, *empty, capture_ns=last_data)
+    assert mon.cap(POSE, FWD, t).reason == "dead"
+    mon.update_tracks(t + 1, *empty, capture_ns=0)  # never any data
+    assert mon.cap(POSE, FWD, t + 1).reason == "dead"

@@ -50,6 +50,12 @@ class SeparationConfig(Section):
         1.5, gt=0, le=30.0, description="Tracks older than this, or none received yet: the cap is 0 [s]."
     )
 
+    data_latency_s: float = Field(
+        0.5, ge=0, le=10.0,
+        description="Allowed age of the sensor data the tracks rest on (Tracks.header.capture_ns) beyond which "
+        "it counts towards staleness [s].",
+    )
+
     @model_validator(mode="after")
     def _consistent(self) -> "SeparationConfig":
         if self.dead_after_s <= self.stale_after_s:
