@@ -17,6 +17,11 @@ is left behind), and writes a run folder:
     DIR/trajectory.png   the bed's path and the people's, over the hallway
     DIR/logs/<process>.log
 
+``--kill edge-isn1@10`` injects a fault: that process is SIGKILLed at 10 s of
+world time and the run goes on without it (metrics.json records it under
+``killed``; with an edge node lost, ``coverage_creep_s`` says how long the bed
+crept because its path ran through space no live node saw).
+
 Exit status 0 when the scenario completed with no collision, 1 otherwise.
 """
 
@@ -152,7 +157,16 @@ def main(argv: list[str]) -> int:
                         help="config override passed to every process")
     parser.add_argument("--seed", type=int, default=None,
                         help="scenario seed (shorthand for --set sim.seed=N; default: the site's [sim] seed)")
+    parser.add_argument("--kill", action="append", default=[], metavar="PROCESS@SECONDS",
+                        help="fault injection: SIGKILL a process (edge-<node>, central, bridge) at this world time")
     args = parser.parse_args(argv)
+    kills: dict[str, float] = {}
+    for item in args.kill:
+        name, _, when = item.rpartition("@")
+        try:
+            kills[name] = float(when)
+        except ValueError:
+            parser.error(f"--kill {item!r}: expected PROCESS@SECONDS, e.g. edge-isn1@10")
     if args.seed is not None:
         args.overrides.append(f"sim.seed={args.seed}")
     if args.delay_ms < 0 or args.jitter_ms < 0 or args.timeout <= 0:
@@ -173,6 +187,11 @@ def main(argv: list[str]) -> int:
     system = LocalSystem(site_path, scenario=scenario, run_dir=out, delay_ms=args.delay_ms,
                          jitter_ms=args.jitter_ms, overrides=args.overrides)
     rec = system.rec
+    bad = sorted(set(kills) - (set(system.specs) - {"router", "sim"}))
+    if bad:
+        parser.error(f"--kill: unknown process {', '.join(bad)}; choose from "
+                     f"{', '.join(sorted(set(system.specs) - {'router', 'sim'}))}")
+    killed: dict[str, float] = {}
     with system:
         try:
             print(f"demo: starting {len(system.specs)} processes (router {system.router_endpoint}) ...", flush=True)
@@ -188,6 +207,11 @@ def main(argv: list[str]) -> int:
                     mode = rec.states[-1][1].mode if rec.states else "?"
                     print(f"demo: t={system.world_time():6.1f}s bed ({x:5.2f}, {y:5.2f}, {math.degrees(psi):6.1f} deg) "
                           f"mode {mode:<8} people {len(rec.people[-1])}", flush=True)
+                for name, when in kills.items():
+                    if name not in killed and rec.t and system.world_time() >= when:
+                        system.kill(name)
+                        killed[name] = system.world_time()
+                        print(f"demo: killed {name} at t={killed[name]:.1f}s", flush=True)
                 if system.world_time() > args.timeout:
                     failure = f"timeout after {args.timeout:.0f} s of world time"
                     break
@@ -205,6 +229,7 @@ def main(argv: list[str]) -> int:
     metrics["seed"] = site.sim.seed
     metrics["delay_ms"], metrics["jitter_ms"] = args.delay_ms, args.jitter_ms
     metrics["failure"] = failure
+    metrics["killed"] = killed
     metrics["processes_left_behind"] = left
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
     if rec.t:
