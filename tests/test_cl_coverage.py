@@ -114,3 +114,14 @@ def test_config_coverage_command_reports_and_draws(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "node isn1: sees" in out and "node isn2: sees" in out and "seen by no node: 0.0 m^2" in out
     assert png.stat().st_size > 10_000
+
+
+def test_demo_kill_flag_is_checked_before_anything_starts(tmp_path, capsys):
+    from sapcope import demo
+
+    for bad, message in (("edge-isn1", "PROCESS@SECONDS"), ("nosuch@3", "unknown process nosuch"),
+                         ("router@1", "unknown process router")):
+        with pytest.raises(SystemExit) as exc:
+            demo.main(["--kill", bad, "--out", str(tmp_path / "run")])
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
