@@ -75,7 +75,7 @@ class SeparationCap:
     """The monitor's verdict for one control tick."""
 
     speed_mps: float  # largest |wheel speed| allowed now (math.inf = no limit)
-    reason: str  # "clear" | "near" | "stale" | "dead" | "disabled"
+    reason: str  # one of REASONS: "clear" | "near" | "stale" | "dead" | "disabled"
     nearest_m: float  # border-to-border distance robot rectangle -> nearest person disc (inf if none)
     closing_mps: float  # that person's closing speed towards the robot (>= 0)
 
@@ -141,8 +141,8 @@ class SeparationMonitor:
     def cap(self, robot_pose: np.ndarray, robot_velocity: np.ndarray, now_ns: int,
             travel_dir: np.ndarray | None = None) -> SeparationCap:
         """robot_pose (3,) [X, Y, psi]; robot_velocity (2,) world-frame CG velocity [m/s]
-        or (3,) [vx, vy, psi_dot] (the yaw rate then counts for the border points). People are extrapolated from stamp_ns
-        to now_ns (constant velocity); the cap is the largest speed from which braking at
+        or (3,) [vx, vy, psi_dot] (the yaw rate then counts for the border points). People
+        are extrapolated from stamp_ns to now_ns (constant velocity); the cap is the largest speed from which braking at
         decel after reaction_time keeps margin_m to every person (module docstring).
         travel_dir (2,): world direction the bed is commanded to move, used while it
         stands (measured speed < STANDSTILL_MPS); without it any direction is assumed."""

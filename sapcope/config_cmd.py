@@ -39,7 +39,8 @@ def coverage_report(site: SiteConfig, png: str | None = None) -> str:
     free = cmap.free
     n_free = int(free.sum())
     area = cmap.cell**2
-    lines = [f"free floor {n_free * area:.1f} m^2 in {cmap.cell} m cells (seen: {site.central.coverage.view_heights_m} m "
+    heights = site.central.coverage.view_heights_m
+    lines = [f"free floor {n_free * area:.1f} m^2 in {cmap.cell} m cells (seen: {heights} m "
              f"above the floor in an image, no wall between)"]
     for k, node in enumerate(cmap.node_ids):
         seen, alone = int((cmap.seen[k] & free).sum()), int(cmap.only_seen_by(node).sum())

@@ -52,7 +52,8 @@ PUBLISHER = textwrap.dedent(
             now = time.time_ns()
             if time.monotonic() - t0 < tracks_for:
                 trk.put(Tracks(header=Header(capture_ns=now), stamp_ns=now, track_id=np.arange(k, dtype=np.int64),
-                               track_class=np.zeros(k, np.uint8), state=people, cov=np.tile(np.eye(5) * 0.01, (k, 1, 1)),
+                               track_class=np.zeros(k, np.uint8), state=people,
+                               cov=np.tile(np.eye(5) * 0.01, (k, 1, 1)),  # position sigma 0.1 m
                                confirmed=np.ones(k, bool), last_update_ns=np.full(k, now, np.int64)))
             cmd.put(PlanCommand(header=Header(capture_ns=now), robot_id="bed1",
                                 u0=np.array([speed, speed, 0.0, 0.0]), u_seq=np.zeros((10, 4)),
@@ -154,11 +155,10 @@ def test_tracks_lost_speed_falls_to_creep_then_zero(router_port, tmp_path):
     stamps = np.array([s.stamp_ns for s in states]) * 1e-9
     speed = np.array([float(np.max(np.abs(s.commanded[:2]))) for s in states])
     t_lost = stamps[0] + 3.0  # the publisher's tracks_for (its clock starts a few ms after ours)
-    print(f"\ntracks lost: commanded {speed[stamps < t_lost].max():.2f} m/s before, "
-          f"{speed[(stamps > t_lost + sep.stale_after_s + 0.4) & (stamps < t_lost + sep.dead_after_s - 0.1)].max():.3f} "
+    stale = (stamps > t_lost + sep.stale_after_s + 0.45) & (stamps < t_lost + sep.dead_after_s - 0.1)
+    print(f"\ntracks lost: commanded {speed[stamps < t_lost].max():.2f} m/s before, {speed[stale].max():.3f} "
           f"m/s while stale, {speed[-1]:.3f} m/s at the end; counters {stats['counters']}")
     assert speed[stamps < t_lost].max() > SPEED - 0.05
-    stale = (stamps > t_lost + sep.stale_after_s + 0.45) & (stamps < t_lost + sep.dead_after_s - 0.1)
     assert stale.any() and np.all(speed[stale] <= sep.creep_mps + 1e-9)
     dead = stamps > t_lost + sep.dead_after_s + 0.35  # + ramp from creep at the rate limit + schedule slack
     assert dead.any() and np.all(speed[dead] == 0.0)

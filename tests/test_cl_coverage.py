@@ -69,7 +69,8 @@ def test_path_check_looks_as_far_as_the_bed_needs_to_slow_to_creep():
     verdict = g.check(*up(before), 0.7, {"isn1"})
     assert not verdict.covered and verdict.uncovered_points > 0
     v, c = 0.7, CFG.creep_mps
-    assert verdict.lookahead_m == pytest.approx(v * CFG.reaction_time_s + (v * v - c * c) / (2 * CFG.decel_mps2) + CFG.cell_m)
+    slow_down = v * CFG.reaction_time_s + (v * v - c * c) / (2 * CFG.decel_mps2)
+    assert verdict.lookahead_m == pytest.approx(slow_down + CFG.cell_m)
 
 
 def test_cap_falls_at_the_rate_limit_to_creep_and_keeps_steering():
