@@ -63,6 +63,7 @@ class PerceptionLoop:
             raise ValueError(f"central.mode must be 'delay_aware' or 'baseline', got {self.mode!r}")
         self.nodes: dict[str, NodeStatus] = {n.id: NodeStatus() for n in site.nodes}
         self.counters: dict[str, int] = {"detections": 0, "bad_frames": 0, "ticks": 0, "tick_errors": 0}
+        self._had_token: set[str] = set()  # nodes whose liveliness token was ever seen
 
     # ---------------------------------------------------------------- input
     def on_detections(self, msg, arrival_s: float) -> bool:
@@ -90,6 +91,8 @@ class PerceptionLoop:
         if process != "edge" or not source:
             return
         st = self.nodes.setdefault(source, NodeStatus())
+        if alive:
+            self._had_token.add(source)
         if st.alive != alive:
             log.info("node %s %s", source, "came" if alive else "went")
         st.alive = alive
@@ -104,8 +107,11 @@ class PerceptionLoop:
         return out
 
     def live_nodes(self, t_now: float) -> set[str]:
-        """Nodes whose view counts now: liveliness token present and data within node_timeout_s."""
-        return {n for n, st in self.nodes.items() if st.alive and t_now - st.last_arrival <= self.central.node_timeout_s}
+        """Nodes whose view counts now: data within node_timeout_s, and the liveliness token present
+        (a node whose token was never seen, e.g. detections replayed from a recording, counts by
+        its data alone; a killed one is then lost after node_timeout_s instead of at once)."""
+        return {n for n, st in self.nodes.items()
+                if t_now - st.last_arrival <= self.central.node_timeout_s and (st.alive or n not in self._had_token)}
 
     def tick(self, t_now: float) -> TrackSet:
         """Process what arrived and return the tracks extrapolated to `t_now` (CL clock, s)."""

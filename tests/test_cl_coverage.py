@@ -91,14 +91,15 @@ def test_config_names_a_bad_key():
         CoverageConfig(view_heights_m=(5.0,))
 
 
-def test_live_nodes_need_a_liveliness_token_and_recent_data():
+def test_live_nodes_need_recent_data_and_their_liveliness_token():
     from central_layer.perception_node import PerceptionLoop
 
     loop = PerceptionLoop(SITE)
     timeout = SITE.central.node_timeout_s
     loop.nodes["isn1"].last_arrival = 10.0  # as on_detections records a frame's arrival
     loop.nodes["isn2"].last_arrival = 10.0
-    assert loop.live_nodes(10.1) == set()  # no token seen yet
+    assert loop.live_nodes(10.1) == BOTH  # no token ever seen (a replay): the data alone counts
+    assert loop.live_nodes(10.0 + timeout + 0.01) == set()
     loop.on_alive("edge/isn1", True)
     loop.on_alive("edge/isn2", True)
     assert loop.live_nodes(10.1) == BOTH

@@ -63,8 +63,8 @@ def _check_creep(system: LocalSystem, lost_at: float, v_lost: float, detect_s: f
     body = footprint_border_points(robot.length_m, robot.width_m, cmap.cell)
     wheel_rate = min(site.bridge.rate_limit[:2])
     # loss detection + one plan period + the bridge's ramp + 20 Hz state sampling,
-    # + 0.25 s for scheduling on a loaded machine
-    settle = detect_s + 1.5 / site.central.planner_rate_hz + (v_lost - cfg.creep_mps) / wheel_rate + 0.1 + 0.25
+    # + 0.5 s for scheduling on a loaded machine (measured: up to 0.34 s of it used)
+    settle = detect_s + 1.5 / site.central.planner_rate_hz + (v_lost - cfg.creep_mps) / wheel_rate + 0.1 + 0.5
     after = [(t, s) for t, s in _states_since(system, lost_at) if t <= lost_at + window_s]
     in_lost_area = [(t, s) for t, s in after
                     if not cmap.covered(to_world(np.asarray(s.pose), body), {"isn2"}).all()]
