@@ -10,10 +10,23 @@ The robot, MPC, PS field, baselines and hallway come from the site config (``--s
 deploy/site.toml): the table describes the planner configuration the deployed system runs.
     sapcope bench planner --pedestrians walk.csv --start 1.5,0,0 --goal 14.25,0 --json out.json
 
-Rows (one per scenario x method): scenario, method, runs, successes, collisions,
-clearance_mean_m, clearance_std_m (of each run's minimum clearance), distance_*,
-time_* (travelled), intimate_time_s (mean per run), solve_ms_p50/p99/max (planner
-compute time per step). Beside the JSON: ``<stem>_trajectories_<scenario>.png``
+Replayed people do not yield; give their free space without a site file:
+    sapcope bench planner --pedestrians sim/data/crowds/eth.csv --free-space -8,-3.5,15,13.5 \
+        --start 6,-0.5,1.5708 --goal 6,11 --json out.json
+
+Methods: ``sfm``, ``mpc_pf``, ``proposed``, each optionally with variants after colons:
+``:filter`` / ``:nofilter`` (the braking-safe filter, ``[safety]``; default: on for ``proposed``
+as the site config says, off for the two baselines, which stay the published methods),
+``:constraint`` / ``:both`` (``[safety] mode``), ``:monitor`` (the bridge's speed-and-separation
+monitor, ``app_layer.separation``, run in the loop as the bridge runs it: on the true people as
+Tracks, before the bridge's rate limiter, at the plant step), e.g. ``proposed:nofilter:monitor``.
+
+Rows (one per scenario x method): scenario, method, runs, successes (reached with no moving
+contact), reached, collisions, contacts, moving_contacts, avoidable_contacts (sums over runs;
+``central_layer.planning.metrics``), stopped_time_s (mean), safety_slowed / safety_brake
+(filter interventions, sum), monitor_interventions (sum), clearance_mean_m, clearance_std_m
+(of each run's minimum clearance), distance_*, time_* (travelled), intimate_time_s (mean per
+run), solve_ms_p50/p99/max (planner compute time per step). Beside the JSON: ``<stem>_trajectories_<scenario>.png``
 (first run of every method, like the paper's figures) and ``<stem>_compute.png``
 (violin plot of compute time per scenario and method). ``--out DIR`` writes every
 run as ``DIR/<scenario>_<method>_<run>.npz``: t (T,), robot (T,3), u (T,4) applied
@@ -36,6 +49,8 @@ from schemas.config import load_site
 from central_layer.planning.metrics import run_metrics
 from central_layer.planning.planner import METHODS, Planner
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.bridge import BridgeConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.world import HallwayConfig
 from sim.bed_plant import BedPlant
 from sim.hallway import hallway_geometry
@@ -54,6 +69,8 @@ class PlanningSetup:
     ps: PSFieldConfig
     baselines: BaselinesConfig
     hallway: HallwayConfig
+    safety: SafetyConfig = SafetyConfig()
+    bridge: BridgeConfig = BridgeConfig()
 
     @staticmethod
     def default() -> "PlanningSetup":
@@ -64,7 +81,44 @@ class PlanningSetup:
     def from_site(path: Path | str = DEFAULT_SITE, overrides: list[str] | None = None) -> "PlanningSetup":
         """The planning sections of a site config (what ``sapcope central`` runs)."""
         site = load_site(Path(path), list(overrides or []))
-        return PlanningSetup(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway)
+        return PlanningSetup(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, site.safety,
+                             site.bridge)
+
+
+VARIANTS = ("filter", "nofilter", "constraint", "both", "monitor")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A planner method with its safety layers: ``proposed``, ``proposed:nofilter:monitor``, ..."""
+
+    name: str
+    method: str
+    filter: bool
+    mode: str
+    monitor: bool
+
+    @staticmethod
+    def parse(text: str, setup: "PlanningSetup") -> "MethodSpec":
+        base, *opts = [x.strip() for x in text.split(":")]
+        if base not in METHODS:
+            raise ValueError(f"unknown method {base!r}; choose from {', '.join(METHODS)}")
+        bad = [o for o in opts if o not in VARIANTS]
+        if bad:
+            raise ValueError(f"method {text!r}: unknown variant(s) {', '.join(bad)}; choose from {', '.join(VARIANTS)}")
+        filt = setup.safety.enabled if base == "proposed" else False
+        mode = setup.safety.mode
+        for o in opts:
+            if o == "filter":
+                filt = True
+            elif o == "nofilter":
+                filt = False
+            elif o in ("constraint", "both"):
+                filt, mode = True, o
+        return MethodSpec(text, base, filt, mode, "monitor" in opts)
+
+    def safety(self, setup: "PlanningSetup") -> SafetyConfig | None:
+        return setup.safety.model_copy(update={"enabled": True, "mode": self.mode}) if self.filter else None
 
 
 @dataclass
@@ -77,15 +131,28 @@ class Episode:
     status: list
     reached: bool
     wall_contact: bool
+    safety: dict | None = None       # filter interventions {"slowed", "brake"}
+    monitor: dict | None = None      # monitor interventions by reason
 
 
-def run_episode(setup: PlanningSetup, method: str, people, robot_start, waypoints, *, seed: int,
+def run_episode(setup: PlanningSetup, method: str | MethodSpec, people, robot_start, waypoints, *, seed: int,
                 time_limit: float, plant_dt: float = 0.02, n_humans: int | None = None,
                 human_ids=None) -> Episode:
-    """One closed-loop run; ``people`` has ``step(dt, robot_pose, robot_size, robot_velocity)`` and ``observe()``."""
+    """One closed-loop run; ``people`` has ``step(dt, robot_pose, robot_size, robot_velocity)`` and ``observe()``.
+    ``method``: a name (the default layers of ``MethodSpec.parse``) or a ``MethodSpec``."""
+    spec = method if isinstance(method, MethodSpec) else MethodSpec.parse(method, setup)
     geom = hallway_geometry(setup.hallway)
-    planner = Planner(setup.robot, setup.mpc, setup.ps, setup.baselines, geom, method=method)
+    planner = Planner(setup.robot, setup.mpc, setup.ps, setup.baselines, geom, method=spec.method,
+                      safety=spec.safety(setup))
     planner.set_route(np.asarray(waypoints, float))
+    monitor = None
+    if spec.monitor:
+        from app_layer.separation import SeparationMonitor
+
+        monitor = SeparationMonitor(setup.bridge.separation.model_copy(update={"enabled": True}),
+                                    setup.robot.length_m, setup.robot.width_m)
+        rate = np.asarray(setup.bridge.rate_limit, float)
+        u_bridge = np.zeros(4)
     plant = BedPlant(setup.robot, seed=seed + 7919, pose=robot_start)
     size = (setup.robot.length_m, setup.robot.width_m)
     t_s = setup.mpc.t_s
@@ -112,15 +179,29 @@ def run_episode(setup: PlanningSetup, method: str, people, robot_start, waypoint
         u_applied = res.u0
         for _k in range(n_sub):
             ids, hs = people.observe()
-            _record(T_rec, R_rec, U_rec, H_rec, t, state.pose, u_applied, ids, hs, col, len(ids_all))
             vel = kin.derivatives(plant.pose, plant.u, setup.robot.l_f, setup.robot.l_r)[:2]
+            u_out = u_applied
+            if monitor is not None:
+                # as the bridge: the monitor's cap on the commanded input, then the rate limiter
+                ns = int(round(t * 1e9))
+                monitor.update_tracks(ns, hs, np.zeros(len(hs), np.uint8), np.ones(len(hs), bool))
+                go = kin.derivatives(plant.pose, u_applied, setup.robot.l_f, setup.robot.l_r)[:2]
+                cap = monitor.cap(plant.pose, vel, ns, travel_dir=go)
+                u_lim = monitor.limit(u_applied, cap)
+                u_bridge = np.clip(u_lim, u_bridge - rate * dt, u_bridge + rate * dt)
+                u_out = u_bridge
+            _record(T_rec, R_rec, U_rec, H_rec, t, state.pose, u_out, ids, hs, col, len(ids_all))
             people.step(dt, plant.pose.copy(), size, vel)
-            state = plant.step(u_applied, dt)
+            state = plant.step(u_out, dt)
             t += dt
             if not wall and not geom.footprint_inside(state.pose, *size):
                 wall = True
+        if monitor is not None:
+            u_applied = u_bridge.copy()   # the planner sees what the bridge commands (RobotState.commanded)
     return Episode(np.array(T_rec), np.array(R_rec), np.array(U_rec), np.array(H_rec).reshape(len(T_rec), len(ids_all), 3),
-                   np.array(solve), status, reached, wall)
+                   np.array(solve), status, reached, wall,
+                   dict(planner.safety.interventions) if planner.safety is not None else None,
+                   dict(monitor.interventions) if monitor is not None else None)
 
 
 def _record(T, R, U, H, t, pose, u, ids, hs, col, n):
@@ -135,7 +216,7 @@ def _record(T, R, U, H, t, pose, u, ids, hs, col, n):
     H.append(h)
 
 
-def _summary(scen: str, method: str, metrics: list, solve_ms: np.ndarray) -> dict:
+def _summary(scen: str, method: str, metrics: list, solve_ms: np.ndarray, episodes: list | None = None) -> dict:
     c = np.array([m.clearance_m for m in metrics], float)
     c = np.where(np.isfinite(c), c, np.nan)
     d = np.array([m.distance_m for m in metrics])
@@ -146,7 +227,15 @@ def _summary(scen: str, method: str, metrics: list, solve_ms: np.ndarray) -> dic
     return {
         "scenario": scen, "method": method, "runs": len(metrics),
         "successes": int(sum(m.success for m in metrics)),
+        "reached": int(sum(m.reached for m in metrics)),
         "collisions": int(sum(m.collisions for m in metrics)),
+        "contacts": int(sum(m.contacts for m in metrics)),
+        "moving_contacts": int(sum(m.moving_contacts for m in metrics)),
+        "avoidable_contacts": int(sum(m.avoidable_contacts for m in metrics)),
+        "stopped_time_s": f(np.array([m.stopped_time_s for m in metrics])),
+        "safety_slowed": int(sum((e.safety or {}).get("slowed", 0) for e in episodes or [])),
+        "safety_brake": int(sum((e.safety or {}).get("brake", 0) for e in episodes or [])),
+        "monitor_interventions": int(sum(sum((e.monitor or {}).values()) for e in episodes or [])),
         "clearance_mean_m": f(c), "clearance_std_m": s(c),
         "distance_mean_m": f(d), "distance_std_m": s(d),
         "time_mean_s": f(tt), "time_std_s": s(tt),
@@ -157,7 +246,8 @@ def _summary(scen: str, method: str, metrics: list, solve_ms: np.ndarray) -> dic
     }
 
 
-def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: RobotConfig) -> None:
+def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: RobotConfig,
+                       waypoints: np.ndarray | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -183,11 +273,11 @@ def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: Robot
             if ok.any():
                 ax.plot(xy[ok, 0], xy[ok, 1], "--", lw=1, color="0.35")
                 ax.plot(xy[ok, 0][0], xy[ok, 1][0], "o", ms=4, color="0.35")
-        ax.plot(*GOAL_1, "k*", ms=9)
-        ax.plot(*GOAL_2, "k*", ms=9)
+        for g in (np.stack([GOAL_1, GOAL_2]) if waypoints is None else np.asarray(waypoints)[1:]):
+            ax.plot(*g, "k*", ms=9)
         ax.set_aspect("equal")
-        ax.set_xlim(-0.5, 16.5)
-        ax.set_ylim(-2.5, 10.5)
+        ax.set_xlim(geom.rects[:, 0].min() - 0.5, geom.rects[:, 1].max() + 0.5)
+        ax.set_ylim(geom.rects[:, 2].min() - 0.5, geom.rects[:, 3].max() + 0.5)
         ax.set_title(f"{scen}: {m}")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
@@ -241,6 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="config override, e.g. mpc.ps_weight=20")
     p.add_argument("--pedestrians", type=Path, help="CSV t,id,x,y of recorded people (replaces --humans)")
+    p.add_argument("--free-space", metavar="X0,Y0,X1,Y1[;...]",
+                   help="free-space rectangles of a replay (replaces the site's [hallway]), e.g. -8,-3.5,15,13.5")
     p.add_argument("--start", help="robot start X,Y,YAW for --pedestrians (default 1.5,0,0)")
     p.add_argument("--goal", help="robot goal X,Y for --pedestrians (default: goal 1 then goal 2 of the hallway)")
     p.add_argument("--out", type=Path, help="directory for per-run trajectories (.npz) and metrics")
@@ -253,34 +345,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        print(f"error: unknown method(s) {', '.join(bad)}; choose from {', '.join(METHODS)}", file=sys.stderr)
-        return 2
     if args.runs < 1:
         print("error: --runs must be >= 1", file=sys.stderr)
         return 2
+    overrides = list(args.overrides)
+    if args.free_space:
+        from sim.crowds import FreeSpaceError, free_space_override
+        try:
+            overrides.append(free_space_override(args.free_space))
+        except FreeSpaceError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     try:
-        setup = PlanningSetup.from_site(args.site, args.overrides)
+        setup = PlanningSetup.from_site(args.site, overrides)
+        specs = [MethodSpec.parse(m.strip(), setup) for m in args.methods.split(",") if m.strip()]
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    methods = [sp.name for sp in specs]
     geom = hallway_geometry(setup.hallway)
     cases = []  # (scenario name, factory(seed) -> (people, start, waypoints, H, ids, time_limit))
     if args.pedestrians is not None:
         from sim.ped_replay import ReplayFileError, read_pedestrian_csv
+        counts: dict = {}
         try:
-            tracks = read_pedestrian_csv(args.pedestrians)
+            tracks = read_pedestrian_csv(args.pedestrians, counts)
         except ReplayFileError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
+        if any(counts.values()):
+            print("replay warnings: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v), file=sys.stderr)
         start = _floats(args.start, 3, "start") if args.start else np.array([1.5, 0.0, 0.0])
         wps = np.vstack([start[:2], _floats(args.goal, 2, "goal")]) if args.goal else np.vstack([start[:2], GOAL_1, GOAL_2])
         ids = sorted(tracks)
 
         def replay_case(seed, tracks=tracks, start=start, wps=wps, ids=ids):
-            rep = PedestrianReplay(tracks)
+            rep = PedestrianReplay(tracks, warnings=counts)
             return rep, start, wps, len(ids), ids, max(args.time_limit, 0.0)
 
         cases.append((args.pedestrians.stem, replay_case))
@@ -304,17 +404,19 @@ def main(argv: list[str] | None = None) -> int:
     rows, solve_all = [], {}
     for name, factory in cases:
         first = {}
-        for m in methods:
-            metrics, solves = [], []
+        for spec in specs:
+            m = spec.name
+            metrics, solves, eps = [], [], []
             for r in range(args.runs):
                 seed = args.seed + r
                 people, start, wps, H, ids, tl = factory(seed)
-                ep = run_episode(setup, m, people, start, wps, seed=seed, time_limit=tl,
+                ep = run_episode(setup, spec, people, start, wps, seed=seed, time_limit=tl,
                                  plant_dt=args.plant_dt, n_humans=H, human_ids=ids)
                 met = run_metrics(ep.t, ep.robot, ep.humans, setup.robot.length_m, setup.robot.width_m,
                                   setup.robot.human_radius_m, reached=ep.reached, wall_contact=ep.wall_contact)
                 metrics.append(met)
                 solves.append(ep.solve_ms)
+                eps.append(ep)
                 if r == 0:
                     first[m] = ep
                 if args.out is not None:
@@ -330,16 +432,16 @@ def main(argv: list[str] | None = None) -> int:
                 prog.update(note=f"{name} {m} run {r}")
             sm = np.concatenate(solves) if solves else np.zeros(0)
             solve_all[(name, m)] = sm
-            rows.append(_summary(name, m, metrics, sm))
+            rows.append(_summary(name, m, metrics, sm, eps))
         if not args.no_plots and first:
-            _plot_trajectories(args.json.with_name(f"{args.json.stem}_trajectories_{name}.png"), name, geom, first,
-                               setup.robot)
+            _plot_trajectories(args.json.with_name(f"{args.json.stem}_trajectories_{name.replace(':', '_')}.png"), name,
+                               geom, first, setup.robot, factory(args.seed)[2])
     write_json("planner", rows, args.json)
     if not args.no_plots:
         _plot_compute(args.json.with_name(f"{args.json.stem}_compute.png"), solve_all)
     for row in rows:
         print(f"{row['scenario']:>6} {row['method']:>9}: success {row['successes']}/{row['runs']} "
-              f"coll {row['collisions']} clear {row['clearance_mean_m']:.3f}+-{row['clearance_std_m']:.3f} m "
+              f"coll {row['collisions']} moving {row['moving_contacts']} avoidable {row['avoidable_contacts']} clear {row['clearance_mean_m']:.3f}+-{row['clearance_std_m']:.3f} m "
               f"time {row['time_mean_s']:.1f} s dist {row['distance_mean_m']:.2f} m "
               f"solve p50 {row['solve_ms_p50']:.2f} ms")
     return 0

@@ -1,9 +1,20 @@
 """Replay of recorded pedestrian trajectories (people who do not react).
 
 CSV with the header ``t,id,x,y`` (seconds, integer id, metres), any row order.
-A person is present from its first to its last sample; positions are linearly
-interpolated, velocity and heading come from the interpolated motion (heading
-held while the person stands still).
+Recorded people are replayed as recorded, never refused for their shape; what
+is unusual is counted in ``warnings`` (and by ``read_pedestrian_csv``):
+
+- ``single_sample``: a person seen at one instant only is present for one sample
+  period ``dt_rec`` (the file's median sampling interval) centred on that instant,
+  standing still;
+- ``duplicate_time``: several samples of one person at the same ``t``: their mean;
+- ``gaps``: a pause longer than ``GAP_FACTOR * dt_rec`` between two samples of a
+  person splits the track; the person is absent in between (as recorded);
+- ``appeared_near_robot``: (at run time) a person who appeared within
+  ``NEAR_ROBOT_M`` of the robot's footprint.
+
+Within a track segment positions are linearly interpolated, velocity and heading
+come from the interpolated motion (heading held while the person stands still).
 """
 
 from __future__ import annotations
@@ -13,48 +24,109 @@ from pathlib import Path
 
 import numpy as np
 
+# A pause longer than this many sampling intervals between two samples is a gap in the track.
+GAP_FACTOR = 3.0
+# A person appearing this close to the robot's footprint (border to centre) is counted [m].
+NEAR_ROBOT_M = 1.5
+
 
 class ReplayFileError(ValueError):
     """The pedestrian CSV cannot be used; the message names the file, line and reason."""
 
 
-class PedestrianReplay:
-    """Recorded people. ``step(dt, ...)`` advances the clock; ``observe()`` like ``PedestrianSim``."""
+def _dt_rec(tracks: dict[int, np.ndarray]) -> float:
+    """Median sampling interval [s] over every person's consecutive samples (0.1 s if none)."""
+    d = np.concatenate([np.diff(tr[:, 0]) for tr in tracks.values() if len(tr) > 1] or [np.zeros(0)])
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else 0.1
 
-    def __init__(self, tracks: dict[int, np.ndarray], t0: float | None = None):
+
+def split_segments(tracks: dict[int, np.ndarray], dt_rec: float) -> tuple[list[tuple[int, np.ndarray]], dict]:
+    """Tracks ``{id: (T, 3) [t, x, y]}`` -> segments [(id, (T_s, 3))] split at gaps > GAP_FACTOR dt_rec,
+    and counts {"single_sample", "gaps"} (a segment of one sample is a single sample)."""
+    segs, counts = [], {"single_sample": 0, "gaps": 0}
+    for pid in sorted(tracks):
+        tr = tracks[pid]
+        cut = np.flatnonzero(np.diff(tr[:, 0]) > GAP_FACTOR * dt_rec) + 1
+        counts["gaps"] += len(cut)
+        for part in np.split(tr, cut):
+            counts["single_sample"] += int(len(part) == 1)
+            segs.append((int(pid), part))
+    return segs, counts
+
+
+class PedestrianReplay:
+    """Recorded people. ``step(dt, ...)`` advances the clock; ``observe()`` like ``PedestrianSim``.
+
+    ``tracks``: ``{id: (T_i, 3) [t, x, y]}`` sorted by t (T_i >= 1); ``t0``: start clock (default:
+    the first sample); ``dt_rec``: sampling interval of the recording (default: the median)."""
+
+    def __init__(self, tracks: dict[int, np.ndarray], t0: float | None = None, dt_rec: float | None = None,
+                 warnings: dict | None = None):
         if not tracks:
             raise ReplayFileError("the replay holds no pedestrians")
+        self.dt_rec = float(dt_rec) if dt_rec is not None else _dt_rec(tracks)
+        segs, counts = split_segments(tracks, self.dt_rec)
+        self.warnings = {"single_sample": 0, "duplicate_time": 0, "gaps": 0, "appeared_near_robot": 0}
+        for k, v in {**counts, **(warnings or {})}.items():
+            self.warnings[k] = max(self.warnings.get(k, 0), int(v))
         self.ids = np.array(sorted(tracks), dtype=np.int64)
-        self.tracks = [tracks[i] for i in self.ids]          # each (T_i, 3) [t, x, y] sorted by t
-        self.t_first = np.array([tr[0, 0] for tr in self.tracks])
-        self.t_last = np.array([tr[-1, 0] for tr in self.tracks])
-        self.t = float(self.t_first.min()) if t0 is None else float(t0)
+        self._col = {int(i): j for j, i in enumerate(self.ids)}
+        self.seg_id = np.array([self._col[pid] for pid, _ in segs], dtype=np.int64)   # (S,) column of each segment
+        self.segs = [s for _, s in segs]
+        half = 0.5 * self.dt_rec
+        self.seg_first = np.array([s[0, 0] - (half if len(s) == 1 else 0.0) for s in self.segs])
+        self.seg_last = np.array([s[-1, 0] + (half if len(s) == 1 else 0.0) for s in self.segs])
+        self.t = float(min(s[0, 0] for s in self.segs)) if t0 is None else float(t0)
         self._heading = np.zeros(len(self.ids))
-        for j, tr in enumerate(self.tracks):
+        for j in range(len(self.ids)):
+            tr = tracks[int(self.ids[j])]
             d = tr[-1, 1:] - tr[0, 1:]
             self._heading[j] = np.arctan2(d[1], d[0]) if np.linalg.norm(d) > 1e-6 else 0.0
+        self._was_present = np.zeros(len(self.ids), dtype=bool)
+        # the world's pedestrian interface (sim.world_node.WorldModel): per column
+        self.pos = np.zeros((len(self.ids), 2))
+        self.vel = np.zeros((len(self.ids), 2))
+        self.heading = self._heading.copy()
+        self.active = np.zeros(len(self.ids), dtype=bool)
+        self._refresh()
 
     @property
     def duration(self) -> float:
-        return float(self.t_last.max() - self.t_first.min())
+        return float(self.seg_last.max() - self.seg_first.min())
+
+    @property
+    def t_end(self) -> float:
+        return float(self.seg_last.max())
 
     @staticmethod
     def load(path: str | Path) -> "PedestrianReplay":
-        return PedestrianReplay(read_pedestrian_csv(path))
+        counts: dict = {}
+        tracks = read_pedestrian_csv(path, counts)
+        return PedestrianReplay(tracks, warnings=counts)
 
     def step(self, dt: float, robot_pose=None, robot_size=None, robot_velocity=None) -> None:
-        """Advance the replay clock; the robot is ignored (recorded people do not react)."""
+        """Advance the replay clock; the robot is ignored (recorded people do not react), except that
+        people appearing within NEAR_ROBOT_M of its footprint are counted."""
         if not (dt > 0):
             raise ValueError(f"dt must be > 0, got {dt}")
         self.t += dt
+        self._refresh()
+        new = self.active & ~self._was_present
+        if new.any() and robot_pose is not None:
+            from central_layer.planning.geometry import rect_point_distance
 
-    def observe(self):
-        """People present at the current time: (ids ``(H,)``, states ``(H, 5)`` [x, y, yaw, v, omega])."""
+            length, width = robot_size if robot_size is not None else (2.6, 1.0)
+            d = rect_point_distance(np.asarray(robot_pose, float), length, width, self.pos[new])
+            self.warnings["appeared_near_robot"] += int((d <= NEAR_ROBOT_M).sum())
+        self._was_present = self.active.copy()
+
+    def _refresh(self) -> None:
+        """Positions, velocities, headings and presence of every person at ``self.t``."""
         t = self.t
-        rows, ids = [], []
-        for j, tr in enumerate(self.tracks):
-            if not (self.t_first[j] <= t <= self.t_last[j]):
-                continue
+        self.active[:] = False
+        for s in np.flatnonzero((self.seg_first <= t) & (t <= self.seg_last)):
+            j, tr = self.seg_id[s], self.segs[s]
             x = np.interp(t, tr[:, 0], tr[:, 1])
             y = np.interp(t, tr[:, 0], tr[:, 2])
             h = 0.05
@@ -64,16 +136,25 @@ class PedestrianReplay:
                 vy = (np.interp(tb, tr[:, 0], tr[:, 2]) - np.interp(ta, tr[:, 0], tr[:, 2])) / (tb - ta)
             else:
                 vx = vy = 0.0
-            v = float(np.hypot(vx, vy))
-            if v > 0.1:
+            if np.hypot(vx, vy) > 0.1:
                 self._heading[j] = np.arctan2(vy, vx)
-            rows.append([x, y, self._heading[j], v, 0.0])
-            ids.append(self.ids[j])
-        return np.array(ids, dtype=np.int64), np.array(rows, dtype=float).reshape(-1, 5)
+            self.pos[j] = (x, y)
+            self.vel[j] = (vx, vy)
+            self.active[j] = True
+        self.vel[~self.active] = 0.0
+        self.heading = self._heading.copy()
+
+    def observe(self):
+        """People present at the current time: (ids ``(H,)``, states ``(H, 5)`` [x, y, yaw, v, omega])."""
+        a = self.active
+        st = np.column_stack([self.pos[a], self._heading[a], np.linalg.norm(self.vel[a], axis=1), np.zeros(a.sum())])
+        return self.ids[a].copy(), st.reshape(-1, 5)
 
 
-def read_pedestrian_csv(path: str | Path) -> dict[int, np.ndarray]:
-    """Parse the CSV into ``{id: (T, 3) [t, x, y]}`` sorted by t; raise ``ReplayFileError`` on bad data."""
+def read_pedestrian_csv(path: str | Path, counts: dict | None = None) -> dict[int, np.ndarray]:
+    """Parse the CSV into ``{id: (T, 3) [t, x, y]}`` sorted by t (T >= 1); raise ``ReplayFileError`` on a
+    file that can not be read as t,id,x,y. Samples of one person at the same t are averaged; ``counts``
+    (if given) receives {"duplicate_time", "single_sample", "gaps"}."""
     path = Path(path)
     if not path.is_file():
         raise ReplayFileError(f"{path}: no such file")
@@ -103,12 +184,40 @@ def read_pedestrian_csv(path: str | Path) -> dict[int, np.ndarray]:
             per_id.setdefault(int(pid_f), []).append((t, x, y))
     if not per_id:
         raise ReplayFileError(f"{path}: no data rows after the header")
-    out = {}
+    out, dup = {}, 0
     for pid, rows in per_id.items():
         arr = np.array(sorted(rows), dtype=float)
-        if len(arr) < 2:
-            raise ReplayFileError(f"{path}: pedestrian id {pid} has a single sample; at least 2 are needed")
-        if (np.diff(arr[:, 0]) <= 0).any():
-            raise ReplayFileError(f"{path}: pedestrian id {pid} has two samples at the same time t")
+        ts, inv = np.unique(arr[:, 0], return_inverse=True)
+        if len(ts) < len(arr):
+            dup += len(arr) - len(ts)
+            xy = np.zeros((len(ts), 2))
+            np.add.at(xy, inv, arr[:, 1:])
+            arr = np.column_stack([ts, xy / np.bincount(inv)[:, None]])
         out[pid] = arr
+    if counts is not None:
+        _, c = split_segments(out, _dt_rec(out))
+        counts.update(c, duplicate_time=dup)
     return out
+
+
+def tracks_window(tracks: dict[int, np.ndarray], t0: float, t1: float) -> dict[int, np.ndarray]:
+    """The samples with t0 <= t <= t1, times shifted so that t0 -> 0 (people with no sample left out)."""
+    out = {}
+    for pid, tr in tracks.items():
+        m = (tr[:, 0] >= t0) & (tr[:, 0] <= t1)
+        if m.any():
+            w = tr[m].copy()
+            w[:, 0] -= t0
+            out[pid] = w
+    return out
+
+
+def write_pedestrian_csv(path: str | Path, tracks: dict[int, np.ndarray]) -> None:
+    """Write ``{id: (T, 3) [t, x, y]}`` as the CSV ``t,id,x,y`` (rows sorted by t, id)."""
+    rows = sorted((float(r[0]), int(pid), float(r[1]), float(r[2])) for pid, tr in tracks.items() for r in tr)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        fh.write("t,id,x,y\n")
+        for t, pid, x, y in rows:
+            fh.write(f"{t:.4f},{pid},{x:.4f},{y:.4f}\n")

@@ -97,6 +97,8 @@ class SocialMPC:
 
     def __init__(self, robot: RobotConfig, cfg: MPCConfig, field, hallway: HallwayGeometry, field_weight: float):
         self.robot, self.cfg, self.field, self.hallway = robot, cfg, field, hallway
+        # added to the human clearance (m) by the planner's braking-distance mode ([safety] mode "constraint")
+        self.extra_clearance_m = 0.0
         self.field_weight = float(field_weight)
         Np, Nc = cfg.n_p, cfg.n_c
         self.Np, self.Nc = Np, Nc
@@ -435,7 +437,8 @@ class SocialMPC:
         """Clearance rows of the nearest Hc humans per step (`qp_kernel.human_clearance_rows`)."""
         vals, ub = np.empty((self.Np, self.Hc, 3)), np.empty((self.Np, self.Hc))
         qp_kernel.human_clearance_rows(xs, hp, 0.5 * self.robot.length_m, 0.5 * self.robot.width_m,
-                                       self.robot.human_radius_m + self.cfg.human_clearance_m,
+                                       self.robot.human_radius_m + self.cfg.human_clearance_m
+                                       + self.extra_clearance_m,
                                        HUMAN_ACTIVE_RANGE_M, INF, vals, ub)
         Ax[self.a_hum] = vals
         rh = self.rows["hum"]

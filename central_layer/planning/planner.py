@@ -32,8 +32,10 @@ from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.recovery import WedgeRecovery, wedged
 from central_layer.planning.reference import Route
+from central_layer.planning.safety import BrakingSafetyFilter, SafetyDecision
 from central_layer.planning.sfm import SocialForcePlanner
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.world import HallwayConfig
 
 METHODS = ("proposed", "mpc_pf", "sfm")
@@ -58,13 +60,15 @@ class PlanResult:
     status: str
     solve_ms: float
     done: bool
+    safety: str = "off"      # the braking-safe filter's reason ("clear", "slowed", "brake") or "off"
 
 
 class Planner:
     """One planner per robot (see module docstring). ``method`` in ``METHODS``."""
 
     def __init__(self, robot: RobotConfig, mpc: MPCConfig, ps: PSFieldConfig, baselines: BaselinesConfig,
-                 hallway: HallwayConfig | HallwayGeometry, method: str = "proposed"):
+                 hallway: HallwayConfig | HallwayGeometry, method: str = "proposed",
+                 safety: SafetyConfig | None = None):
         if method not in METHODS:
             raise ValueError(f"unknown planner method {method!r}; choose one of {', '.join(METHODS)}")
         self.robot, self.mpc_cfg, self.ps_cfg, self.baselines, self.method = robot, mpc, ps, baselines, method
@@ -86,6 +90,15 @@ class Planner:
         self._fails = 0
         self.recovery = WedgeRecovery(mpc.recovery)
         self.last_timings: dict = {}
+        # passive safety (central_layer.planning.safety): the filter after the planner and/or the
+        # braking distance in the MPC's human clearance ([safety] mode)
+        self.safety_cfg = safety
+        on = safety is not None and safety.enabled
+        self.safety = BrakingSafetyFilter(robot, mpc.t_s, safety) if on and safety.mode != "constraint" else None
+        self._brake_clearance = on and safety.mode != "filter" and self.mpc is not None
+        self._braking = BrakingSafetyFilter(robot, mpc.t_s, safety) if self._brake_clearance else None
+        self._ctx: tuple | None = None
+        self.last_safety: SafetyDecision | None = None
 
     # ------------------------------------------------------------------
     def set_route(self, route) -> None:
@@ -107,9 +120,10 @@ class Planner:
         self._fails = 0
         self.recovery.reset()
 
-    def step(self, t: float, robot_pose, robot_input, humans) -> PlanResult:
+    def step(self, t: float, robot_pose, robot_input, humans, humans_std=None) -> PlanResult:
         """Plan at time ``t`` [s] from ``robot_pose (3,)`` [X, Y, psi], the last applied input
-        ``robot_input (4,)`` and humans ``(H, 5)`` [x, y, yaw, v, omega] (H may be 0)."""
+        ``robot_input (4,)`` and humans ``(H, 5)`` [x, y, yaw, v, omega] (H may be 0) with their
+        position standard deviation ``humans_std (H,)`` [m] (None: 0; used by the safety filter)."""
         t0 = time.perf_counter()
         pose = _finite(robot_pose, (3,), "robot_pose")
         u_prev = np.clip(_finite(robot_input, (4,), "robot_input"), -self.u_max, self.u_max)
@@ -118,6 +132,13 @@ class Planner:
             raise PlannerInputError("humans must be finite (H, 5) [x, y, yaw, v, omega]")
         if not np.isfinite(t):
             raise PlannerInputError(f"t must be finite, got {t}")
+        std = None if humans_std is None else np.nan_to_num(np.asarray(humans_std, float).reshape(-1), nan=1.0,
+                                                             posinf=1.0)
+        if std is not None and len(std) != len(h):
+            raise PlannerInputError(f"humans_std must have one value per human ({len(h)}), got {len(std)}")
+        self._ctx = (u_prev, h, std)
+        if self._brake_clearance:
+            self.mpc.extra_clearance_m = self._braking.stopping_distance(float(np.max(np.abs(u_prev[:2]))))
         Np, Nc = self.mpc_cfg.n_p, self.mpc_cfg.n_c
         if self.route is None:
             u = self._stop_input(u_prev)
@@ -200,10 +221,20 @@ class Planner:
         return u
 
     def _result(self, u0, u_seq, pose, status, t0, done) -> PlanResult:
+        safety = "off"
+        if self.safety is not None and not done and self._ctx is not None:
+            u_prev, h, std = self._ctx
+            dec = self.safety.check(pose, u_prev, u0, h, std)
+            self.last_safety = dec
+            safety = dec.reason
+            if dec.reason != "clear":
+                u0 = dec.u
+                u_seq = np.array(u_seq, float)
+                u_seq[0] = u0
         x_pred = kin.rollout(pose, np.asarray(u_seq)[np.minimum(np.arange(self.mpc_cfg.n_p), self.mpc_cfg.n_c - 1)],
                              self.robot.l_f, self.robot.l_r, self.mpc_cfg.t_s)
         return PlanResult(u0=np.asarray(u0, float).copy(), u_seq=np.asarray(u_seq, float).copy(), x_pred=x_pred,
-                          status=status, solve_ms=1e3 * (time.perf_counter() - t0), done=done)
+                          status=status, solve_ms=1e3 * (time.perf_counter() - t0), done=done, safety=safety)
 
 
 def _nearest_clearance(pose: np.ndarray, robot: RobotConfig, xy: np.ndarray) -> float:

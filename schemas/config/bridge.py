@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from schemas.config.base import Section
+from schemas.config.separation import SeparationConfig
 
 _PAPER_ABS = (0.7, 0.7, math.pi / 2, math.pi / 2)
 _PAPER_RATE = (1.0, 1.0, math.pi / 24, math.pi / 24)
@@ -64,6 +65,7 @@ class BridgeConfig(Section):
     serial_port: str = Field("/dev/ttyUSB0", description="Serial device of the actuator board.")
     serial_baud: int = Field(115200, gt=0, description="Serial baud rate.")
     plant_seed: int = Field(0, ge=0, description="Seed of the simulated plant's noise.")
+    separation: SeparationConfig = SeparationConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> "BridgeConfig":
@@ -75,6 +77,11 @@ class BridgeConfig(Section):
             raise ValueError(
                 f"bridge.stop_decel_mps2={self.stop_decel_mps2} exceeds the wheel rate limit "
                 f"{min(self.rate_limit[:2])} m/s^2; lower it or raise bridge.rate_limit"
+            )
+        if self.separation.decel_mps2 > self.stop_decel_mps2 + 1e-12:
+            raise ValueError(
+                f"bridge.separation.decel_mps2={self.separation.decel_mps2} exceeds "
+                f"bridge.stop_decel_mps2={self.stop_decel_mps2}: the monitor may not assume harder braking than the stop ramp"
             )
         if self.state_rate_hz > self.control_rate_hz:
             raise ValueError(

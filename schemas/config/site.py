@@ -18,6 +18,7 @@ from schemas.config.base import Section
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import NodeConfig
 from schemas.config.sim import SimConfig
 from schemas.config.tracking import CentralConfig, TrackerConfig
@@ -38,6 +39,7 @@ class SiteConfig(Section):
     mpc: MPCConfig = MPCConfig()
     ps_field: PSFieldConfig = PSFieldConfig()
     baselines: BaselinesConfig = BaselinesConfig()
+    safety: SafetyConfig = SafetyConfig()
     perception: PerceptionConfig = PerceptionConfig()
     tracker: TrackerConfig = TrackerConfig()
     central: CentralConfig = CentralConfig()

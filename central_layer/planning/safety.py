@@ -1,0 +1,169 @@
+"""Braking-safe command filter (passive safety; `[safety]`, ``schemas.config.safety``).
+
+The planner's command u (4,) [v_f, v_r, d_f, d_r] goes out only if, from the bed's pose and its
+last input u_prev, the bed can still stop inside its rate limits before its footprint reaches any
+tracked person's predicted disc. Contact with a person who walks into a standing bed is not the
+bed's doing; contact while it moves is (passive safety: only the braking manoeuvre, up to the
+stop, is checked).
+
+Candidates. s = braking at the rate limit from u_prev (both wheel speeds scaled by one factor
+down by du = a T_s, steering held); c_i = s + alpha_i (u - s), alpha_i = 1, ..., 0 equally spaced
+(a convex combination of two inputs inside the rate box stays inside it). The first safe c_i
+goes out; none safe: s (brake at the rate limit).
+
+Braking manoeuvre of a candidate c, max wheel speed v(tau) (tau from now):
+    tau <= t_h = T_s + reaction:  v = v0 + clip(v_c - v0, -a tau, a tau)   (rate-limited to c, held)
+    tau >  t_h:                   v = max(0, v(t_h) - a (tau - t_h))          (braking at a)
+with v0 = max|u_prev wheels|, v_c = max|c wheels|. Wheel speeds scale together at fixed steering,
+so the CG moves along the arc of the unit input c^ = c / v_c with the pseudo-distance
+sigma(tau) = int_0^tau v: with course theta0 = psi0 + atan2(vy^, vx^), CG speed
+|v^| = |(vx^, vy^)| and yaw rate w^ per unit wheel speed (paper eqs. 8-11 at psi = 0),
+    psi = psi0 + w^ sigma
+    X = X0 + |v^| / w^ (sin(theta0 + w^ sigma) - sin theta0),  Y = Y0 - |v^| / w^ (cos(theta0 + w^ sigma) - cos theta0)
+(straight line X0 + |v^| sigma cos theta0, ... when |w^| ~ 0).
+
+People: CVTR (``prediction.predict_cvtr``) on the same time grid; disc radius
+    r(tau) = r_h + margin + k sigma_pos + g tau.
+A candidate is unsafe if at some grid time with v(tau) > 0 the footprint-to-disc clearance
+d(tau) = dist(footprint(tau), p(tau)) - r(tau) < 0 while dist(tau) < dist(0) (the bed gets closer
+to that person than now: moving away from someone already near is allowed).
+
+Pure core: numpy in, dataclass out, time is not read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from central_layer.planning import kinematics as kin
+from central_layer.planning.geometry import rect_point_distance
+from central_layer.planning.prediction import predict_cvtr
+from schemas.config.planning import RobotConfig
+from schemas.config.safety import SafetyConfig
+
+_EPS_V = 1e-3      # m/s: below this the bed counts as standing
+_EPS_D = 1e-3      # m: "closer than now"
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    """u ``(4,)`` the command to send; alpha (1 = the planner's command, 0 = braking at the rate limit);
+    reason "clear" (unchanged) | "slowed" | "brake" (no candidate safe: braking at the rate limit) |
+    "disabled"; nearest_m: smallest predicted clearance d(tau) over the chosen manoeuvre while moving
+    (inf if nobody); stop_s: time to standstill of the chosen manoeuvre."""
+
+    u: np.ndarray
+    alpha: float
+    reason: str
+    nearest_m: float
+    stop_s: float
+
+
+class BrakingSafetyFilter:
+    """See module docstring. ``check(pose, u_prev, u, humans, pos_std)`` -> ``SafetyDecision``."""
+
+    def __init__(self, robot: RobotConfig, t_s: float, cfg: SafetyConfig):
+        self.robot, self.cfg, self.t_s = robot, cfg, float(t_s)
+        self.decel = min(cfg.decel_mps2, robot.rate_bounds_per_second(t_s)[0], robot.rate_bounds_per_second(t_s)[1])
+        self.du = self.decel * self.t_s
+        self.t_hold = self.t_s + cfg.reaction_time_s
+        n = int(np.ceil((self.t_hold + robot.v_max / self.decel) / cfg.check_dt_s)) + 1
+        self.tau = cfg.check_dt_s * np.arange(n + 1)                         # (K+1,)
+        self.alphas = np.linspace(1.0, 0.0, cfg.candidates)                   # (C,)
+        self.interventions = {"slowed": 0, "brake": 0}
+        self.checks = 0
+
+    # ------------------------------------------------------------------
+    def stop_input(self, u_prev: np.ndarray) -> np.ndarray:
+        """Braking at the rate limit: both wheel speeds scaled by one factor, max |v| down by du; steering held."""
+        u = np.array(u_prev, dtype=float)
+        vmax = float(np.max(np.abs(u[:2])))
+        u[:2] *= 0.0 if vmax <= self.du else 1.0 - self.du / vmax
+        return u
+
+    def speed_profiles(self, v0: float, vc: np.ndarray) -> np.ndarray:
+        """Max wheel speed v(tau) ``(C, K+1)`` for candidate speeds ``vc (C,)`` (module docstring)."""
+        a, tau, th = self.decel, self.tau[None, :], self.t_hold
+        vc = np.asarray(vc, float)[:, None]
+        v1 = v0 + np.clip(vc - v0, -a * np.minimum(tau, th), a * np.minimum(tau, th))
+        vh = v0 + np.clip(vc - v0, -a * th, a * th)
+        return np.where(tau <= th, v1, np.maximum(vh - a * (tau - th), 0.0))
+
+    def braking_poses(self, pose: np.ndarray, u_prev: np.ndarray, cands: np.ndarray):
+        """Poses ``(C, K+1, 3)`` and speeds ``(C, K+1)`` of the braking manoeuvres of ``cands (C, 4)``."""
+        pose = np.asarray(pose, float)
+        cands = np.asarray(cands, float).reshape(-1, 4)
+        v0 = float(np.max(np.abs(u_prev[:2])))
+        vc = np.max(np.abs(cands[:, :2]), axis=1)                            # (C,)
+        unit = cands.copy()
+        prev_dir = np.asarray(u_prev[:2], float) / max(v0, 1e-12)
+        small = vc < 1e-9
+        unit[:, :2] = np.where(small[:, None], prev_dir[None, :], cands[:, :2] / np.maximum(vc, 1e-12)[:, None])
+        d = kin.derivatives(np.zeros((len(cands), 3)), unit, self.robot.l_f, self.robot.l_r)   # (C,3) at psi=0
+        speed = np.hypot(d[:, 0], d[:, 1])
+        course = np.arctan2(d[:, 1], d[:, 0])
+        w = d[:, 2]
+        v = self.speed_profiles(v0, vc)                                       # (C,K+1)
+        dt = np.diff(self.tau)
+        sig = np.concatenate([np.zeros((len(cands), 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt, 1)], 1)
+        th0 = pose[2] + course[:, None]
+        ws = w[:, None] * sig
+        straight = np.abs(w) < 1e-6
+        wsafe = np.where(straight, 1.0, w)[:, None]
+        X = np.where(straight[:, None], pose[0] + speed[:, None] * sig * np.cos(th0),
+                     pose[0] + speed[:, None] / wsafe * (np.sin(th0 + ws) - np.sin(th0)))
+        Y = np.where(straight[:, None], pose[1] + speed[:, None] * sig * np.sin(th0),
+                     pose[1] - speed[:, None] / wsafe * (np.cos(th0 + ws) - np.cos(th0)))
+        return np.stack([X, Y, pose[2] + ws], -1), v
+
+    def check(self, pose, u_prev, u, humans, pos_std=None) -> SafetyDecision:
+        """Filter the command ``u (4,)`` given the pose ``(3,)``, the last input ``u_prev (4,)``, people
+        ``humans (H, 5)`` [x, y, yaw, v, omega] and their position std ``pos_std (H,)`` [m] (0 if None)."""
+        u = np.asarray(u, float)
+        u_prev = np.asarray(u_prev, float)
+        self.checks += 1
+        if not self.cfg.enabled:
+            return SafetyDecision(u.copy(), 1.0, "disabled", float("inf"), 0.0)
+        pose = np.asarray(pose, float)
+        h = np.asarray(humans, float).reshape(-1, 5)
+        std = np.zeros(len(h)) if pos_std is None else np.asarray(pos_std, float).reshape(-1)
+        keep = np.linalg.norm(h[:, :2] - pose[:2], axis=1) <= self.cfg.range_m
+        h, std = h[keep], std[keep]
+        s = self.stop_input(u_prev)
+        cands = s[None, :] + self.alphas[:, None] * (u - s)[None, :]        # (C,4)
+        poses, v = self.braking_poses(pose, u_prev, cands)
+        stop = self._stop_time(v)
+        if not len(h):
+            return SafetyDecision(u.copy(), 1.0, "clear", float("inf"), float(stop[0]))
+        K1 = len(self.tau)
+        hp = np.concatenate([h[None, :, :3], predict_cvtr(h, K1 - 1, self.cfg.check_dt_s, self.cfg.max_omega)], 0)
+        c = self.cfg
+        radius = (self.robot.human_radius_m + c.margin_m + c.sigma_k * std)[None, :] + c.growth_mps * self.tau[:, None]
+        dist = rect_point_distance(poses, self.robot.length_m, self.robot.width_m,
+                                   np.broadcast_to(hp[None, :, :, :2], (len(cands), K1, len(h), 2)))   # (C,K+1,H)
+        clear = dist - radius[None]
+        moving = (v > _EPS_V)[:, :, None]
+        bad = moving & (clear < 0.0) & (dist < dist[:, :1, :] - _EPS_D)
+        unsafe = bad.any(axis=(1, 2))
+        ok = np.flatnonzero(~unsafe)
+        i = int(ok[0]) if len(ok) else len(cands) - 1
+        nearest = np.where(moving[i], clear[i], np.inf).min() if len(h) else np.inf
+        if i == 0:
+            reason = "clear"
+        else:
+            reason = "slowed" if len(ok) else "brake"
+            self.interventions[reason] += 1
+        return SafetyDecision(cands[i].copy(), float(self.alphas[i]), reason, float(nearest), float(stop[i]))
+
+    def _stop_time(self, v: np.ndarray) -> np.ndarray:
+        """Time to standstill per candidate ``(C,)``: the grid time after the last moving sample."""
+        moving = v > _EPS_V
+        last = np.where(moving.any(1), v.shape[1] - 1 - np.argmax(moving[:, ::-1], 1), -1)
+        return np.where(last >= 0, self.tau[np.minimum(last + 1, v.shape[1] - 1)], 0.0)
+
+    def stopping_distance(self, v: float) -> float:
+        """Distance [m] the bed covers from wheel speed v: v t_h + v^2 / (2 a) (the MPC's 'constraint' mode)."""
+        v = abs(float(v))
+        return v * self.t_hold + v * v / (2.0 * self.decel)
