@@ -3,6 +3,9 @@
 One step = linearise + build + update + solve of the proposed MPC, humans within the
 planner's range (scattered around the bed's horizon, walking towards it). Reference
 "osqp_solve": the bare warm-started OSQP ``solve()`` of the same QP in the same run.
+Cases "<H>h+safety": the same steps plus the braking-safe filter's check of their first move
+(``central_layer.planning.safety``, the site default ``[safety]``) in the same run; reference
+"mpc_step": the step without it.
 """
 
 from __future__ import annotations
@@ -16,11 +19,14 @@ from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField
 from central_layer.planning.reference import Route
+from central_layer.planning.safety import BrakingSafetyFilter
+from schemas.config.safety import SafetyConfig
 from schemas.config.planning import MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
 from sim.scenarios import ROBOT_START, GOAL_1, GOAL_2
 
 CASES = (2, 6, 12, 24)
+SAFETY_CASES = (6, 24)
 
 
 def _setup():
@@ -44,7 +50,8 @@ def measure(n_humans: int, steps: int, seed: int = 0) -> dict:
                               np.pi + rng.normal(0, 0.3, n_humans), rng.uniform(0.6, 1.2, n_humans),
                               np.zeros(n_humans)])
     s, guess = 0.0, None
-    step_ms, solve_ms = [], []
+    step_ms, solve_ms, safety_ms = [], [], []
+    safety = BrakingSafetyFilter(robot, cfg.t_s, SafetyConfig())
     for k in range(steps):
         s = route.project(x[:2], s)
         ref, v_ref, steer = route.horizon(s, cfg.n_p, cfg.t_s)
@@ -53,6 +60,8 @@ def measure(n_humans: int, steps: int, seed: int = 0) -> dict:
         sol = mpc.solve(x, u, ref, v_ref, hp, guess, steer_ref=steer)
         t1 = time.perf_counter()
         step_ms.append(1e3 * (t1 - t0))
+        safety.check(x, u, sol.u_seq[0], humans)
+        safety_ms.append(1e3 * (time.perf_counter() - t1))
         # bare solve() of the same QP, from the same warm start as the step's solve
         zw, yw = mpc.last_warm_start
         mpc.solver.warm_start(x=zw, y=yw)
@@ -71,7 +80,7 @@ def measure(n_humans: int, steps: int, seed: int = 0) -> dict:
         if x[0] > 10.0:
             x = np.array([3.0, rng.uniform(-0.3, 0.3), 0.0])
             s, guess = 0.0, None
-    return {"step": np.array(step_ms), "solve": np.array(solve_ms)}
+    return {"step": np.array(step_ms), "solve": np.array(solve_ms), "safety": np.array(safety_ms)}
 
 
 def rows(quick: bool = False) -> list[dict]:
@@ -83,6 +92,11 @@ def rows(quick: bool = False) -> list[dict]:
         out.append({"component": "mpc_step", "case": f"{h}h", "ms_p50": float(np.percentile(st, 50)),
                     "ms_p99": float(np.percentile(st, 99)), "reference": "osqp_solve",
                     "reference_ms_p50": float(np.percentile(so, 50))})
+        if h in SAFETY_CASES:
+            ss = st + m["safety"][5:]
+            out.append({"component": "mpc_step", "case": f"{h}h+safety", "ms_p50": float(np.percentile(ss, 50)),
+                        "ms_p99": float(np.percentile(ss, 99)), "reference": "mpc_step",
+                        "reference_ms_p50": float(np.percentile(st, 50))})
     return out
 
 

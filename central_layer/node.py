@@ -34,7 +34,8 @@ NS = 1_000_000_000
 def _planner(site):
     from central_layer.planning.planner import Planner
 
-    p = Planner(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, method=site.central.planner_method)
+    p = Planner(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, method=site.central.planner_method,
+                safety=site.safety)
     p.set_route(np.asarray(site.central.route, dtype=float))
     return p
 
@@ -108,10 +109,12 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                     seeing = loop.oldest_capture(now / NS) is not None
                     if fresh and last_ts is not None and seeing:
                         loop.tick(now / NS)  # apply the frames that just arrived
-                        humans = loop.humans(loop.cl.tracks_at(now / NS))  # extrapolated to the plan time
+                        ts_now = loop.cl.tracks_at(now / NS)  # extrapolated to the plan time
+                        humans = loop.humans(ts_now)
                         oldest = loop.oldest_capture(now / NS)
                         u = np.asarray(state.commanded, float)
-                        res = planner.step(now / NS, robot_pose_at(state, now, site.robot), u, humans)
+                        res = planner.step(now / NS, robot_pose_at(state, now, site.robot), u, humans,
+                                           person_position_std(ts_now))
                         cap = int(oldest * NS) if oldest is not None else int(state.stamp_ns)
                         cmd_pub.put(PlanCommand(
                             header=Header(capture_ns=max(0, cap)), robot_id=robot_id,
@@ -130,6 +133,14 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             wait_ns = next_pub - time.time_ns()
             stop.wait(min(max(wait_ns / NS, 0.0), 0.005))  # at most 5 ms: frames are acted on promptly
     return 0
+
+
+def person_position_std(ts) -> np.ndarray:
+    """Position standard deviation [m] of the planner's people (confirmed PERSON tracks, the rows of
+    ``PerceptionLoop.humans``): sqrt of the larger of the track's x and y variances. ``(H,)``."""
+    m = ts.confirmed & (ts.track_class == 0)
+    cov = np.asarray(ts.cov, float)[m]
+    return np.sqrt(np.maximum(np.maximum(cov[:, 0, 0], cov[:, 1, 1]), 0.0)) if len(cov) else np.zeros(0)
 
 
 def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:

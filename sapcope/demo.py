@@ -8,13 +8,19 @@ the world, shows progress, ends when the world says the scenario is over or
 at ``--timeout``, shuts every process down (SIGTERM, then SIGKILL; no process
 is left behind), and writes a run folder:
 
-    DIR/metrics.json     completed, collisions, clearance_min_m, time_s, distance_m,
+    DIR/metrics.json     completed, collisions, contacts, moving_contacts, avoidable_contacts,
+                         reached, success, stopped_time_s, clearance_min_m, time_s, distance_m,
                          latency_ms_p50/p99 (capture -> command at the bridge),
                          rejected messages per process, and the other planning metrics
     DIR/trajectory.png   the bed's path and the people's, over the hallway
     DIR/logs/<process>.log
 
-Exit status 0 when the scenario completed with no collision, 1 otherwise.
+Exit status 0 when the scenario completed with no moving contact (no contact while the bed
+moved; people walking into a standing bed, as replayed people do, are counted in ``contacts``),
+1 otherwise.
+
+    sapcope demo --scenario 6p
+    sapcope demo --pedestrians sim/data/crowds/blind_6p_s0.csv    # replayed people who do not yield
 """
 
 from __future__ import annotations
@@ -90,6 +96,14 @@ def _metrics(rec: Recording, site: SiteConfig, launcher_codes: dict, wall_s: flo
     metrics = {
         "completed": reached,
         "collisions": run.collisions if run else None,
+        # passive safety (central_layer.planning.metrics): contacts, those while the bed moved, those
+        # with a person in view >= 2 s before; success = reached with no moving contact
+        "contacts": run.contacts if run else None,
+        "moving_contacts": run.moving_contacts if run else None,
+        "avoidable_contacts": run.avoidable_contacts if run else None,
+        "reached": reached,
+        "success": run.success if run else False,
+        "stopped_time_s": run.stopped_time_s if run else None,
         "clearance_min_m": run.clearance_m if run else None,
         "time_s": run.time_s if run else None,
         "distance_m": run.distance_m if run else None,
@@ -102,7 +116,8 @@ def _metrics(rec: Recording, site: SiteConfig, launcher_codes: dict, wall_s: flo
     }
     if run:
         extra = run.as_dict()
-        for k in ("success", "collisions", "clearance_m", "distance_m", "time_s"):
+        for k in ("success", "collisions", "clearance_m", "distance_m", "time_s", "contacts", "moving_contacts",
+                  "avoidable_contacts", "reached", "stopped_time_s"):
             extra.pop(k)
         metrics["planning"] = extra
     return metrics
@@ -123,6 +138,11 @@ def main(argv: list[str]) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--site", default=str(DEFAULT_SITE), metavar="FILE", help="site TOML (default: deploy/site.toml)")
     parser.add_argument("--scenario", default=None, help="2p, 4p, 6p or a pedestrian CSV (default: the site's [sim] scenario)")
+    parser.add_argument("--pedestrians", default=None, metavar="CSV",
+                        help="replay recorded people (t,id,x,y; they do not yield) in the world instead of the "
+                        "scenario's walkers, e.g. sim/data/crowds/blind_6p_s0.csv")
+    parser.add_argument("--free-space", default=None, metavar="X0,Y0,X1,Y1[;...]",
+                        help="free-space rectangles for every process (replaces the site's [hallway])")
     parser.add_argument("--delay-ms", type=float, default=0.0, help="latency added on every edge-node link")
     parser.add_argument("--jitter-ms", type=float, default=0.0, help="jitter added on every edge-node link")
     parser.add_argument("--timeout", type=float, default=180.0, help="give up after this many seconds of world time")
@@ -134,11 +154,25 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.seed is not None:
         args.overrides.append(f"sim.seed={args.seed}")
+    if args.free_space:
+        from sim.crowds import FreeSpaceError, free_space_override
+        try:
+            args.overrides.append(free_space_override(args.free_space))
+        except FreeSpaceError as exc:
+            parser.error(str(exc))
+    extra = {}
+    if args.pedestrians:
+        csv = Path(args.pedestrians).resolve()
+        if not csv.is_file():
+            parser.error(f"--pedestrians {args.pedestrians}: no such file")
+        extra["sim"] = ["--pedestrians", str(csv)]
     if args.delay_ms < 0 or args.jitter_ms < 0 or args.timeout <= 0:
         parser.error("--delay-ms and --jitter-ms must be >= 0 and --timeout > 0")
     site_path = Path(args.site).resolve()
     site = load_site(site_path, args.overrides)
     scenario = args.scenario or site.sim.scenario
+    if args.pedestrians:
+        scenario = f"{Path(args.pedestrians).stem} (replay; bed route of {scenario})"
     out = Path(args.out)
     if (out / "logs").exists():
         shutil.rmtree(out / "logs")
@@ -149,8 +183,8 @@ def main(argv: list[str]) -> int:
     print(f"demo: scenario {scenario}, {len(site.nodes)} edge nodes"
           + (f", edge links delayed {args.delay_ms:g} +- {args.jitter_ms:g} ms" if args.delay_ms or args.jitter_ms else ""),
           flush=True)
-    system = LocalSystem(site_path, scenario=scenario, run_dir=out, delay_ms=args.delay_ms,
-                         jitter_ms=args.jitter_ms, overrides=args.overrides)
+    system = LocalSystem(site_path, scenario=args.scenario or site.sim.scenario, run_dir=out, delay_ms=args.delay_ms,
+                         jitter_ms=args.jitter_ms, overrides=args.overrides, extra_args=extra)
     rec = system.rec
     with system:
         try:
@@ -195,5 +229,5 @@ def main(argv: list[str]) -> int:
     print(f"demo: run folder {out}/ (metrics.json, trajectory.png, logs/)")
     if failure:
         print(f"demo: FAILED: {failure}", file=sys.stderr)
-    ok = metrics["completed"] and metrics["collisions"] == 0 and not left and not failure
+    ok = metrics["completed"] and metrics["moving_contacts"] == 0 and not left and not failure
     return 0 if ok else 1

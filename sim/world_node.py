@@ -7,7 +7,9 @@ edge nodes' virtual cameras and LiDARs, and consumes the bridge's
 bridge drives, never to a planned trajectory.
 
     WorldModel (pure core, time as an argument)
-        people: sim.scenarios.scenario(name, seed).pedestrians(hallway) (social force)
+        people: sim.scenarios.scenario(name, seed).pedestrians(hallway) (social force), or with
+                `--pedestrians CSV` a replay of recorded people (sim.ped_replay: they do not
+                react to the bed; the bed's start and goals stay the scenario's)
         joints: sim.skeleton.pose_joints(position, heading, speed, phase, body)
     shell: real-time loop at sim.physics_dt_s, truth at sim.truth_rate_hz,
            Health every second, WorldTruth.done when the scenario ends.
@@ -64,12 +66,13 @@ class TruthArrays:
 class WorldModel:
     """Pedestrians + their skeletons; pure (no clock, no I/O)."""
 
-    def __init__(self, scenario, hallway, seed: int = 0) -> None:
+    def __init__(self, scenario, hallway, seed: int = 0, people=None) -> None:
         from sim.skeleton import sample_bodies
 
         self.scenario = scenario
-        self.peds = scenario.pedestrians(hallway)
-        n = len(scenario.starts)
+        # people: the scenario's social-force walkers, or a replay (sim.ped_replay.PedestrianReplay)
+        self.peds = scenario.pedestrians(hallway) if people is None else people
+        n = len(self.peds.ids)
         rng = np.random.default_rng([int(seed), 17])
         self.bodies = sample_bodies(n, rng)
         self.phase = rng.uniform(0.0, 2 * np.pi, n)
@@ -135,13 +138,23 @@ class WorldNode:
     """The shell: bus, real-time loop, recording."""
 
     def __init__(self, site, scenario_name: str, seed: int, *, timeout_s: float, start_timeout_s: float,
-                 wait_for_robot: bool, record: Path | None) -> None:
+                 wait_for_robot: bool, record: Path | None, pedestrians: Path | None = None) -> None:
         from sim.hallway import hallway_geometry
         from sim.scenarios import scenario
 
         self.site = site
-        self.scenario = scenario(scenario_name, seed=seed)
-        self.model = WorldModel(self.scenario, hallway_geometry(site.hallway), seed)
+        people = None
+        if pedestrians is not None:
+            from sim.ped_replay import PedestrianReplay
+
+            people = PedestrianReplay.load(pedestrians)   # ReplayFileError (a ValueError) names the file
+            warn = {k: v for k, v in people.warnings.items() if v}
+            if warn:
+                log.warning("replay %s: %s", pedestrians, ", ".join(f"{k} {v}" for k, v in warn.items()))
+        self.scenario = scenario(scenario_name if pedestrians is None else site.sim.scenario, seed=seed)
+        if pedestrians is not None:
+            self.scenario.name = Path(pedestrians).stem
+        self.model = WorldModel(self.scenario, hallway_geometry(site.hallway), seed, people)
         self.robot_id = site.central.robot_id
         self.robot_size = np.array([site.robot.length_m, site.robot.width_m])
         self.robot_pose = np.asarray(self.scenario.robot_start, dtype=float).copy()
@@ -260,7 +273,8 @@ class WorldNode:
         outcome = {None: "running", EXIT_DONE: "goal_reached", EXIT_TIMEOUT: "timeout"}[result]
         return health_type(
             process="sim",
-            counters={"people_present": int(self.model.peds.active.sum()), "robot_states": self.states_seen},
+            counters={"people_present": int(self.model.peds.active.sum()), "robot_states": self.states_seen,
+                      **{f"replay_{k}": int(v) for k, v in getattr(self.model.peds, "warnings", {}).items()}},
             rejected=bus.rejected(),
             detail={
                 "scenario": self.scenario.name,
@@ -304,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_site_arguments(p)
     p.add_argument("--scenario", default=None, help="2p, 4p or 6p (default: sim.scenario of the site)")
+    p.add_argument("--pedestrians", type=Path, default=None,
+                   help="replay recorded people from a CSV t,id,x,y instead of the scenario's walkers (they do not "
+                   "yield; the bed's start and goals stay the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="scenario seed (default: sim.seed)")
     p.add_argument("--timeout", type=float, default=None, help="scenario time limit [s] (default: sim.timeout_s)")
     p.add_argument("--start-timeout", type=float, default=60.0,
@@ -331,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
             start_timeout_s=args.start_timeout,
             wait_for_robot=not args.no_wait,
             record=args.record,
+            pedestrians=args.pedestrians,
         )
     except (ConfigError, ValueError) as exc:
         print(f"sapcope sim: {exc}", file=sys.stderr)

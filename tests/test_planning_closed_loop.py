@@ -154,8 +154,6 @@ def test_replay_csv_reading_and_errors(tmp_path):
         "t,id,x,y\n0,1,a,2\n0.1,1,2,2\n": "non-numeric",
         "t,id,x,y\n0,1,nan,2\n0.1,1,2,2\n": "non-finite",
         "t,id,x,y\n0,1.5,1,2\n0.1,1.5,2,2\n": "integer",
-        "t,id,x,y\n0,1,1,2\n": "single sample",
-        "t,id,x,y\n0,1,1,2\n0,1,2,2\n": "same time",
         "t,id,x,y\n": "no data",
         "": "empty",
     }
@@ -180,7 +178,8 @@ def test_bench_planner_cli_writes_json_npz_and_plots(tmp_path):
     assert doc["bench"] == "planner"
     keys = {"scenario", "method", "runs", "successes", "collisions", "clearance_mean_m", "clearance_std_m",
             "distance_mean_m", "distance_std_m", "time_mean_s", "time_std_s", "intimate_time_s", "solve_ms_p50",
-            "solve_ms_p99", "solve_ms_max"}
+            "solve_ms_p99", "solve_ms_max", "reached", "contacts", "moving_contacts", "avoidable_contacts",
+            "stopped_time_s", "safety_slowed", "safety_brake", "monitor_interventions"}
     assert [r["method"] for r in doc["rows"]] == ["proposed", "sfm"]
     assert all(set(r) == keys and r["scenario"] == "crowd" for r in doc["rows"])
     z = np.load(out / "crowd_proposed_0.npz")

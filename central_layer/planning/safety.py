@@ -26,7 +26,10 @@ People: CVTR (``prediction.predict_cvtr``) on the same time grid; disc radius
     r(tau) = r_h + margin + k sigma_pos + g tau.
 A candidate is unsafe if at some grid time with v(tau) > 0 the footprint-to-disc clearance
 d(tau) = dist(footprint(tau), p(tau)) - r(tau) < 0 while dist(tau) < dist(0) (the bed gets closer
-to that person than now: moving away from someone already near is allowed).
+to that person than now: moving away from someone already near is allowed). People farther from
+the CG than half the footprint's diagonal + r(tau_max) + (v_person + v_max) tau_max can not reach it
+within the manoeuvre and are not checked; the planner's command is checked first, the slower
+candidates only when it is unsafe.
 
 Pure core: numpy in, dataclass out, time is not read.
 """
@@ -106,17 +109,23 @@ class BrakingSafetyFilter:
         course = np.arctan2(d[:, 1], d[:, 0])
         w = d[:, 2]
         v = self.speed_profiles(v0, vc)                                       # (C,K+1)
-        dt = np.diff(self.tau)
-        sig = np.concatenate([np.zeros((len(cands), 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt, 1)], 1)
-        th0 = pose[2] + course[:, None]
-        ws = w[:, None] * sig
-        straight = np.abs(w) < 1e-6
-        wsafe = np.where(straight, 1.0, w)[:, None]
-        X = np.where(straight[:, None], pose[0] + speed[:, None] * sig * np.cos(th0),
-                     pose[0] + speed[:, None] / wsafe * (np.sin(th0 + ws) - np.sin(th0)))
-        Y = np.where(straight[:, None], pose[1] + speed[:, None] * sig * np.sin(th0),
-                     pose[1] - speed[:, None] / wsafe * (np.cos(th0 + ws) - np.cos(th0)))
-        return np.stack([X, Y, pose[2] + ws], -1), v
+        sig = self._sigma(v)
+        # X = X0 + |v^| sigma cos(theta0 + w^ sigma / 2) sinc(w^ sigma / 2) (the arc's chord; = the module
+        # docstring's formula, finite at w^ = 0), Y likewise with sin
+        half = 0.5 * w[:, None] * sig
+        chord = speed[:, None] * sig * np.sinc(half / np.pi)
+        th = pose[2] + course[:, None] + half
+        out = np.empty(sig.shape + (3,))
+        out[..., 0] = pose[0] + chord * np.cos(th)
+        out[..., 1] = pose[1] + chord * np.sin(th)
+        out[..., 2] = pose[2] + 2.0 * half
+        return out, v
+
+    def _sigma(self, v: np.ndarray) -> np.ndarray:
+        """sigma(tau) = int_0^tau v (trapezoid on the grid) ``(C, K+1)``."""
+        sig = np.zeros_like(v)
+        np.cumsum(0.5 * self.cfg.check_dt_s * (v[:, 1:] + v[:, :-1]), axis=1, out=sig[:, 1:])
+        return sig
 
     def check(self, pose, u_prev, u, humans, pos_std=None) -> SafetyDecision:
         """Filter the command ``u (4,)`` given the pose ``(3,)``, the last input ``u_prev (4,)``, people
@@ -129,33 +138,47 @@ class BrakingSafetyFilter:
         pose = np.asarray(pose, float)
         h = np.asarray(humans, float).reshape(-1, 5)
         std = np.zeros(len(h)) if pos_std is None else np.asarray(pos_std, float).reshape(-1)
-        keep = np.linalg.norm(h[:, :2] - pose[:2], axis=1) <= self.cfg.range_m
+        # people who can not reach the footprint within the longest manoeuvre are left out:
+        # |p - X0| > half diagonal + r(tau_max) + (v_p + v_max) tau_max
+        c = self.cfg
+        tmax = float(self.tau[-1])
+        reach = (0.5 * np.hypot(self.robot.length_m, self.robot.width_m) + self.robot.human_radius_m + c.margin_m
+                 + c.sigma_k * std + c.growth_mps * tmax + (np.abs(h[:, 3]) + self.robot.v_max) * tmax)
+        dcg = np.linalg.norm(h[:, :2] - pose[:2], axis=1)
+        keep = (dcg <= c.range_m) & (dcg <= reach)
         h, std = h[keep], std[keep]
         s = self.stop_input(u_prev)
-        cands = s[None, :] + self.alphas[:, None] * (u - s)[None, :]        # (C,4)
-        poses, v = self.braking_poses(pose, u_prev, cands)
-        stop = self._stop_time(v)
         if not len(h):
-            return SafetyDecision(u.copy(), 1.0, "clear", float("inf"), float(stop[0]))
+            v = self.speed_profiles(float(np.max(np.abs(u_prev[:2]))), np.array([np.max(np.abs(u[:2]))]))
+            return SafetyDecision(u.copy(), 1.0, "clear", float("inf"), float(self._stop_time(v)[0]))
         K1 = len(self.tau)
-        hp = np.concatenate([h[None, :, :3], predict_cvtr(h, K1 - 1, self.cfg.check_dt_s, self.cfg.max_omega)], 0)
-        c = self.cfg
+        hp = np.concatenate([h[None, :, :3], predict_cvtr(h, K1 - 1, c.check_dt_s, c.max_omega)], 0)   # (K+1,H,3)
         radius = (self.robot.human_radius_m + c.margin_m + c.sigma_k * std)[None, :] + c.growth_mps * self.tau[:, None]
+        # the planner's command first (the common case), then the slower candidates together
+        unsafe0, clear0, v0 = self._unsafe(pose, u_prev, u[None], hp, radius)
+        if not unsafe0[0]:
+            return SafetyDecision(u.copy(), 1.0, "clear", float(clear0[0]), float(self._stop_time(v0)[0]))
+        cands = s[None, :] + self.alphas[1:, None] * (u - s)[None, :]       # (C-1,4)
+        unsafe, clear, v = self._unsafe(pose, u_prev, cands, hp, radius)
+        ok = np.flatnonzero(~unsafe)
+        i = int(ok[0]) if len(ok) else len(cands) - 1
+        reason = "slowed" if len(ok) else "brake"
+        self.interventions[reason] += 1
+        return SafetyDecision(cands[i].copy(), float(self.alphas[1 + i]), reason, float(clear[i]),
+                              float(self._stop_time(v[i:i + 1])[0]))
+
+    def _unsafe(self, pose, u_prev, cands, hp, radius):
+        """(unsafe ``(C,)``, smallest clearance while moving ``(C,)`` (inf if none), speeds ``(C, K+1)``)
+        of candidates ``(C, 4)`` against people ``hp (K+1, H, 3)`` with disc radii ``(K+1, H)``."""
+        poses, v = self.braking_poses(pose, u_prev, cands)
+        C, K1, H = len(cands), len(self.tau), hp.shape[1]
         dist = rect_point_distance(poses, self.robot.length_m, self.robot.width_m,
-                                   np.broadcast_to(hp[None, :, :, :2], (len(cands), K1, len(h), 2)))   # (C,K+1,H)
+                                   np.broadcast_to(hp[None, :, :, :2], (C, K1, H, 2)))   # (C,K+1,H)
         clear = dist - radius[None]
         moving = (v > _EPS_V)[:, :, None]
         bad = moving & (clear < 0.0) & (dist < dist[:, :1, :] - _EPS_D)
-        unsafe = bad.any(axis=(1, 2))
-        ok = np.flatnonzero(~unsafe)
-        i = int(ok[0]) if len(ok) else len(cands) - 1
-        nearest = np.where(moving[i], clear[i], np.inf).min() if len(h) else np.inf
-        if i == 0:
-            reason = "clear"
-        else:
-            reason = "slowed" if len(ok) else "brake"
-            self.interventions[reason] += 1
-        return SafetyDecision(cands[i].copy(), float(self.alphas[i]), reason, float(nearest), float(stop[i]))
+        nearest = np.where(moving, clear, np.inf).min(axis=(1, 2))
+        return bad.any(axis=(1, 2)), nearest, v
 
     def _stop_time(self, v: np.ndarray) -> np.ndarray:
         """Time to standstill per candidate ``(C,)``: the grid time after the last moving sample."""
