@@ -321,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pedestrians", type=Path, default=None,
                    help="replay recorded people from a CSV t,id,x,y instead of the scenario's walkers (they do not "
                    "yield; the bed's start and goals stay the scenario's)")
+    p.add_argument("--free-space", default=None, metavar="X0,Y0,X1,Y1[;...]",
+                   help="free-space rectangles (replaces the site's [hallway]; the other processes need the same)")
     p.add_argument("--seed", type=int, default=None, help="scenario seed (default: sim.seed)")
     p.add_argument("--timeout", type=float, default=None, help="scenario time limit [s] (default: sim.timeout_s)")
     p.add_argument("--start-timeout", type=float, default=60.0,
@@ -339,6 +341,10 @@ def main(argv: list[str] | None = None) -> int:
     from schemas.errors import ConfigError
 
     try:
+        if args.free_space:
+            from sim.crowds import free_space_override
+
+            args.overrides.append(free_space_override(args.free_space))
         site = site_from_args(args)
         node = WorldNode(
             site,

@@ -213,3 +213,17 @@ def test_world_model_replays_recorded_people(tmp_path):
     assert sorted(tr.person_id.tolist()) == [4, 9]
     assert tr.joints.shape == (2, 17, 3) and np.isfinite(tr.joints).all()
     np.testing.assert_allclose(tr.position[list(tr.person_id).index(4)], [4.0, 0.0])
+
+
+def test_central_layer_gives_the_planner_each_persons_position_std():
+    from types import SimpleNamespace
+
+    from central_layer.node import person_position_std
+
+    cov = np.zeros((3, 5, 5))
+    cov[:, 0, 0] = [0.04, 0.01, 0.09]
+    cov[:, 1, 1] = [0.01, 0.16, 0.0]
+    ts = SimpleNamespace(confirmed=np.array([True, True, False]), track_class=np.array([0, 0, 0], np.uint8), cov=cov)
+    np.testing.assert_allclose(person_position_std(ts), [0.2, 0.4])
+    ts.confirmed[:] = False
+    assert person_position_std(ts).shape == (0,)

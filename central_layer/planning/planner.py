@@ -14,6 +14,15 @@ every live run (6 of 6, with and without network delay) backed 2.4-2.6 m down th
 start, where the people were going, and they walked past it there to their goals (2.4-3.9 s within
 0.45 m of it). The wedge recovery still reverses (after waiting for people nearby).
 
+Passive safety (``[safety]``, ``central_layer.planning.safety``). Whatever the method returns, the
+command that goes out is checked: from the bed's pose and last input, braking at the rate limit after
+the hold (T_s + reaction time) must stop the footprint before it reaches any person's predicted disc
+(CVTR, position std, growth, margin); else the command is slowed (a convex combination of it and
+braking at the rate limit), or the bed brakes at the rate limit. The MPC's plan is kept (next step's
+warm start); only the first move changes. Mode "constraint" instead adds the current stopping distance
+to the MPC's (soft) human clearance; measured on replayed crowds it does not prevent contacts (see
+README). ``Planner(..., safety=None)`` (the default) plans without either.
+
 Pure core: time is an argument; the only clock read is ``perf_counter`` to report
 the planner's own compute time (``solve_ms``).
 """
