@@ -31,7 +31,9 @@ the CG than half the footprint's diagonal + r(tau_max) + (v_person + v_max) tau_
 within the manoeuvre and are not checked; the planner's command is checked first, the slower
 candidates only when it is unsafe.
 
-Pure core: numpy in, dataclass out, time is not read.
+The check runs compiled (``safety_kernel.first_safe``, candidate by candidate, stopping at the
+first safe one); ``unsafe_reference`` is the same in numpy, for tests. Pure core: numpy in,
+dataclass out, time is not read.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from central_layer.planning import kinematics as kin
+from central_layer.planning import safety_kernel
 from central_layer.planning.geometry import rect_point_distance
 from central_layer.planning.prediction import predict_cvtr
 from schemas.config.planning import RobotConfig
@@ -77,6 +80,14 @@ class BrakingSafetyFilter:
         self.alphas = np.linspace(1.0, 0.0, cfg.candidates)                   # (C,)
         self.interventions = {"slowed": 0, "brake": 0}
         self.checks = 0
+        pr = np.zeros(safety_kernel.N_PARAMS)
+        K = safety_kernel
+        pr[[K.P_LF, K.P_LR, K.P_HALF_L, K.P_HALF_W, K.P_RH, K.P_MARGIN, K.P_SIGMA_K, K.P_GROWTH, K.P_MAX_OMEGA,
+            K.P_DT, K.P_STEPS, K.P_THOLD, K.P_DECEL, K.P_STEER_EPS, K.P_EPS_V, K.P_EPS_D]] = (
+            robot.l_f, robot.l_r, 0.5 * robot.length_m, 0.5 * robot.width_m, robot.human_radius_m, cfg.margin_m,
+            cfg.sigma_k, cfg.growth_mps, cfg.max_omega, cfg.check_dt_s, len(self.tau), self.t_hold, self.decel,
+            kin.STEER_EPS, _EPS_V, _EPS_D)
+        self._params = pr
 
     # ------------------------------------------------------------------
     def stop_input(self, u_prev: np.ndarray) -> np.ndarray:
@@ -138,34 +149,45 @@ class BrakingSafetyFilter:
         pose = np.asarray(pose, float)
         h = np.asarray(humans, float).reshape(-1, 5)
         std = np.zeros(len(h)) if pos_std is None else np.asarray(pos_std, float).reshape(-1)
-        # people who can not reach the footprint within the longest manoeuvre are left out:
-        # |p - X0| > half diagonal + r(tau_max) + (v_p + v_max) tau_max
-        c = self.cfg
-        tmax = float(self.tau[-1])
-        reach = (0.5 * np.hypot(self.robot.length_m, self.robot.width_m) + self.robot.human_radius_m + c.margin_m
-                 + c.sigma_k * std + c.growth_mps * tmax + (np.abs(h[:, 3]) + self.robot.v_max) * tmax)
-        dcg = np.linalg.norm(h[:, :2] - pose[:2], axis=1)
-        keep = (dcg <= c.range_m) & (dcg <= reach)
+        keep = self.reachable(pose, h, std)
         h, std = h[keep], std[keep]
         s = self.stop_input(u_prev)
         if not len(h):
             v = self.speed_profiles(float(np.max(np.abs(u_prev[:2]))), np.array([np.max(np.abs(u[:2]))]))
             return SafetyDecision(u.copy(), 1.0, "clear", float("inf"), float(self._stop_time(v)[0]))
+        cands = np.ascontiguousarray(s[None, :] + self.alphas[:, None] * (u - s)[None, :])   # (C,4)
+        out = np.empty(2)
+        i = int(safety_kernel.first_safe(np.ascontiguousarray(pose), np.ascontiguousarray(u_prev), cands,
+                                         np.ascontiguousarray(h), np.ascontiguousarray(std, dtype=float),
+                                         self._params, out))
+        if i == 0:
+            return SafetyDecision(u.copy(), 1.0, "clear", float(out[0]), float(out[1]))
+        reason = "slowed" if i < len(cands) else "brake"
+        i = min(i, len(cands) - 1)
+        self.interventions[reason] += 1
+        return SafetyDecision(cands[i].copy(), float(self.alphas[i]), reason, float(out[0]), float(out[1]))
+
+    def reachable(self, pose: np.ndarray, h: np.ndarray, std: np.ndarray) -> np.ndarray:
+        """People who may reach the footprint within the longest manoeuvre ``(H,)`` bool: within range_m of
+        the CG and |p - X0| <= half diagonal + r(tau_max) + (v_p + v_max) tau_max."""
+        c = self.cfg
+        tmax = float(self.tau[-1])
+        reach = (0.5 * np.hypot(self.robot.length_m, self.robot.width_m) + self.robot.human_radius_m + c.margin_m
+                 + c.sigma_k * std + c.growth_mps * tmax + (np.abs(h[:, 3]) + self.robot.v_max) * tmax)
+        dcg = np.linalg.norm(h[:, :2] - pose[:2], axis=1)
+        return (dcg <= c.range_m) & (dcg <= reach)
+
+    def unsafe_reference(self, pose, u_prev, cands, humans, pos_std=None):
+        """Numpy reference of ``safety_kernel.first_safe``: (unsafe ``(C,)``, smallest clearance while
+        moving ``(C,)``, speeds ``(C, K+1)``) of every candidate ``(C, 4)`` (no people left out)."""
+        c = self.cfg
+        h = np.asarray(humans, float).reshape(-1, 5)
+        std = np.zeros(len(h)) if pos_std is None else np.asarray(pos_std, float).reshape(-1)
         K1 = len(self.tau)
         hp = np.concatenate([h[None, :, :3], predict_cvtr(h, K1 - 1, c.check_dt_s, c.max_omega)], 0)   # (K+1,H,3)
         radius = (self.robot.human_radius_m + c.margin_m + c.sigma_k * std)[None, :] + c.growth_mps * self.tau[:, None]
-        # the planner's command first (the common case), then the slower candidates together
-        unsafe0, clear0, v0 = self._unsafe(pose, u_prev, u[None], hp, radius)
-        if not unsafe0[0]:
-            return SafetyDecision(u.copy(), 1.0, "clear", float(clear0[0]), float(self._stop_time(v0)[0]))
-        cands = s[None, :] + self.alphas[1:, None] * (u - s)[None, :]       # (C-1,4)
-        unsafe, clear, v = self._unsafe(pose, u_prev, cands, hp, radius)
-        ok = np.flatnonzero(~unsafe)
-        i = int(ok[0]) if len(ok) else len(cands) - 1
-        reason = "slowed" if len(ok) else "brake"
-        self.interventions[reason] += 1
-        return SafetyDecision(cands[i].copy(), float(self.alphas[1 + i]), reason, float(clear[i]),
-                              float(self._stop_time(v[i:i + 1])[0]))
+        return self._unsafe(np.asarray(pose, float), np.asarray(u_prev, float), np.asarray(cands, float).reshape(-1, 4),
+                            hp, radius)
 
     def _unsafe(self, pose, u_prev, cands, hp, radius):
         """(unsafe ``(C,)``, smallest clearance while moving ``(C,)`` (inf if none), speeds ``(C, K+1)``)
@@ -177,7 +199,7 @@ class BrakingSafetyFilter:
         clear = dist - radius[None]
         moving = (v > _EPS_V)[:, :, None]
         bad = moving & (clear < 0.0) & (dist < dist[:, :1, :] - _EPS_D)
-        nearest = np.where(moving, clear, np.inf).min(axis=(1, 2))
+        nearest = np.where(moving, clear, np.inf).min(axis=(1, 2)) if H else np.full(C, np.inf)
         return bad.any(axis=(1, 2)), nearest, v
 
     def _stop_time(self, v: np.ndarray) -> np.ndarray:
