@@ -20,6 +20,7 @@ from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
 from schemas.config.plausibility import PlausibilityConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import NodeConfig
 from schemas.config.sim import SimConfig
 from schemas.config.tracking import CentralConfig, TrackerConfig
@@ -40,6 +41,7 @@ class SiteConfig(Section):
     mpc: MPCConfig = MPCConfig()
     ps_field: PSFieldConfig = PSFieldConfig()
     baselines: BaselinesConfig = BaselinesConfig()
+    safety: SafetyConfig = SafetyConfig()
     perception: PerceptionConfig = PerceptionConfig()
     tracker: TrackerConfig = TrackerConfig()
     central: CentralConfig = CentralConfig()
