@@ -7,7 +7,8 @@ loopback) by a second Zenoh session that speaks for nobody:
 - NodeDetections of a real node stamped +600 s, +5 s, +2 s and at epoch zero,
   from a ghost node the site does not have, with people at 1e9 m, and one on
   isn1's key claiming to be isn2's;
-- a forged RobotState "at the goal";
+- a forged RobotState "at the goal"; forged Tracks (nobody near the bed) for
+  the bridge's separation monitor;
 - 2,000 malformed payloads on the detection, state and command keys.
 
 The demo must complete with 0 collisions, every probe must be counted under
@@ -30,7 +31,7 @@ from central_layer.planning.metrics import run_metrics
 from schemas import keys
 from schemas.bus import zenoh_config
 from schemas.codec import encode
-from schemas.messages import Header, PlanCommand, RobotState
+from schemas.messages import Header, PlanCommand, RobotState, Tracks
 from schemas.signing import Signer, Verifier, generate_keypair
 from sapcope.system import LocalSystem
 from tests.conftest import REPO
@@ -126,6 +127,14 @@ def test_probes_on_a_running_demo(tmp_path: Path) -> None:
             det_pubs["isn2"].put(_detections_payload("isn2", time.time(), [1e9, 1e9]))
             det_pubs["isn1"].put(_detections_payload("isn2", time.time(), [6.0, 0.5]))  # isn1 posing as isn2
 
+            # forged Tracks (nobody near the bed) for the bridge's separation monitor
+            tracks_pub = probe.declare_publisher(keys.tracks(site.site), **qos)
+            empty = Tracks(header=Header(capture_ns=time.time_ns()), stamp_ns=time.time_ns(),
+                           track_id=np.zeros(0, np.int64), track_class=np.zeros(0, np.uint8), state=np.zeros((0, 5)),
+                           cov=np.zeros((0, 5, 5)), confirmed=np.zeros(0, bool), last_update_ns=np.zeros(0, np.int64))
+            for i in range(20):
+                tracks_pub.put(encode(empty, source="cl", seq=2**40 + i, send_ns=time.time_ns()))
+
             # 3. a forged robot state "at the goal"
             goal = np.asarray(site.central.route[-1], float)
             for _ in range(3):
@@ -167,7 +176,7 @@ def test_probes_on_a_running_demo(tmp_path: Path) -> None:
         assert np.hypot(*(robot_xy[-1, :2] - goal)) <= 2 * site.mpc.goal_tolerance_m + 1e-9
 
         # every probe counted under its reason
-        assert bridge.rejected.get("unsigned", 0) >= sent["forged_unsigned"] + N_MALFORMED // 4
+        assert bridge.rejected.get("unsigned", 0) >= sent["forged_unsigned"] + N_MALFORMED // 4 + 20  # + tracks
         assert bridge.rejected.get("bad_signature", 0) >= sent["forged_stranger"]
         replay = sum(bridge.rejected.get(k, 0) for k in ("stale", "expired", "duplicate_seq", "replayed"))
         assert replay >= 5, bridge.rejected
