@@ -76,6 +76,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     if cfg.mode != "router":
         # Keep retrying the router instead of failing at start: a process
         # started before its router (or across a router restart) recovers

@@ -32,10 +32,17 @@ class ZenohConfig(Section):
         (), description="Endpoints to listen on (routers, and peers that accept connections)."
     )
     multicast_scouting: bool = Field(False, description="Enable UDP multicast scouting.")
+    shared_memory: bool = Field(
+        False,
+        description="Zenoh shared-memory transport between processes of one host. Off: with "
+        "zenoh 1.10's default (on) every session that publishes messages of 3 kB or more from "
+        "the same host leaves its 16 MiB pool mapped in the router and each subscriber, never "
+        "released (~20 MB per reconnecting publisher).",
+    )
     config_file: Path | None = Field(
         None,
         description="Optional zenoh JSON5 file (TLS, access control, ...) loaded first; "
-        "mode/connect/listen/scouting above are applied on top.",
+        "mode/connect/listen/scouting/shared_memory above are applied on top.",
     )
 
     @field_validator("connect", "listen")
