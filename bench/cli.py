@@ -14,6 +14,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "timing": ("bench.timing", "compute time of pose MLE, edge frame, fusion+tracking, MPC step"),
     "delay": ("bench.delay", "tracking quality under network delay, baseline vs delay-aware"),
     "planner": ("bench.planner", "the paper's planning table: SFM, MPC+PF and the proposed MPC"),
+    "zenoh_memory": ("bench.zenoh_memory", "router and central-layer RSS over 50 reconnecting publishers"),
 }
 
 

@@ -25,13 +25,16 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--config", help="zenoh JSON5 router config (TLS, access control) applied first")
+    parser.add_argument("--shared-memory", action="store_true",
+                        help="enable zenoh shared memory (off by default: ~20 MB kept per publishing session)")
     args = parser.parse_args(argv)
     listen = list(args.listen)
     if not listen and args.site:
         listen = list(load_site(args.site).zenoh.connect)
     if not listen:
         parser.error("give --listen ENDPOINT or --site FILE")
-    cfg = ZenohConfig(mode="router", listen=tuple(listen), connect=(), config_file=args.config)
+    cfg = ZenohConfig(mode="router", listen=tuple(listen), connect=(), config_file=args.config,
+                      shared_memory=args.shared_memory)
     stop = stop_event()
     log.info("starting zenoh router on %s", ", ".join(listen))
     run_router(cfg, stop)
