@@ -212,6 +212,22 @@ class Site:
         self.listen_session = zenoh.open(zenoh.Config.from_file(str(variant.client_config("monitor"))))
         self.listener = Listener(self.listen_session)
         self._wait_connected()
+        # long-lived declared publishers, as the processes use them (a zenoh 1.x publisher
+        # drops what it believes nobody subscribes to: the ACL must let it learn of them)
+        self._publishers: dict[tuple[int, str], zenoh.Publisher] = {}
+        for key, role in OWNER.items():
+            self.publisher(self.sessions[role], key)
+        for role, key in DENIED:
+            self.publisher(self.sessions[role], key)
+        time.sleep(0.5)
+
+    def publisher(self, session: zenoh.Session, key: str) -> zenoh.Publisher:
+        if (id(session), key) not in self._publishers:
+            self._publishers[(id(session), key)] = session.declare_publisher(key)
+        return self._publishers[(id(session), key)]
+
+    def put(self, role: str, key: str, payload: bytes) -> None:
+        self.publisher(self.sessions[role], key).put(payload)
 
     def _wait_connected(self) -> None:
         deadline = time.monotonic() + 10
@@ -245,13 +261,15 @@ def _mark(what: str) -> bytes:
 def _denied_then_allowed(site: Site, publisher: zenoh.Session, key: str, put_key: str | None = None) -> None:
     """`publisher` puts on put_key (default key), then the key's owner on key: the monitor
     must receive the owner's message and never the first."""
-    bad, good = _mark(f"forged:{put_key or key}"), _mark(f"owner:{key}")
-    publisher.put(put_key or key, bad)
+    bad, bad_declared, good = _mark(f"forged:{put_key or key}"), _mark(f"forged-pub:{put_key or key}"), _mark(f"owner:{key}")
+    publisher.put(put_key or key, bad)  # a plain session put, and one from a declared publisher
+    site.publisher(publisher, put_key or key).put(bad_declared)
     time.sleep(0.05)
-    site.sessions[OWNER[key]].put(key, good)
+    site.put(OWNER[key], key, good)
     assert site.listener.wait_for(good), f"{site.variant.name}: the owner's put on {key} did not arrive"
-    time.sleep(0.2)  # room for the forged one to (wrongly) arrive late
-    assert bad not in site.listener.payloads(), f"{site.variant.name}: {bad!r} was delivered"
+    time.sleep(0.2)  # room for the forged ones to (wrongly) arrive late
+    delivered = {bad, bad_declared} & site.listener.payloads()
+    assert not delivered, f"{site.variant.name}: {delivered} delivered"
 
 
 # --------------------------------------------------------------------------- tests
@@ -259,7 +277,7 @@ def _denied_then_allowed(site: Site, publisher: zenoh.Session, key: str, put_key
 @pytest.mark.parametrize("key", sorted(OWNER))
 def test_each_role_publishes_its_own_keys(site, key):
     payload = _mark(f"own:{key}")
-    site.sessions[OWNER[key]].put(key, payload)
+    site.put(OWNER[key], key, payload)
     assert site.listener.wait_for(payload), f"{site.variant.name}: {OWNER[key]}'s put on {key} did not arrive"
 
 
@@ -281,7 +299,7 @@ def test_role_can_not_delete_or_query(site):
     before = len(site.listener.samples)
     site.sessions["bridge"].delete(key)  # even on its own key
     good = _mark("owner:state")
-    site.sessions["bridge"].put(key, good)
+    site.put("bridge", key, good)
     assert site.listener.wait_for(good)
     time.sleep(0.2)
     kinds = [k for k, _ in site.listener.samples[before:] if k == key]
@@ -332,7 +350,7 @@ def test_roles_receive_what_they_consume(site):
     time.sleep(0.3)
     try:
         for producer, key, _ in flows:
-            site.sessions[producer].put(key, f"{producer}:{key}".encode())
+            site.put(producer, key, f"{producer}:{key}".encode())
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not all(got.values()):
             time.sleep(0.05)
@@ -343,7 +361,7 @@ def test_roles_receive_what_they_consume(site):
             seen: list[bytes] = []
             subs.append(site.sessions[role].declare_subscriber(key, lambda s, seen=seen: seen.append(b"x")))
             time.sleep(0.2)
-            site.sessions[OWNER[key]].put(key, b"private")
+            site.put(OWNER[key], key, b"private")
             assert site.listener.wait_for(b"private")
             time.sleep(0.2)
             assert seen == [], f"{site.variant.name}: {role} read {key}"
