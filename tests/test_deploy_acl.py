@@ -294,7 +294,7 @@ def test_wildcard_puts_are_denied(site, role, pattern):
 
 
 def test_role_can_not_delete_or_query(site):
-    """No role may delete (a delete reaches subscribers as a sample) or ask queries."""
+    """No role may delete (a delete reaches subscribers as a sample), ask queries or answer them."""
     key = f"{SITE}/robot/bed1/state"
     before = len(site.listener.samples)
     site.sessions["bridge"].delete(key)  # even on its own key
@@ -304,8 +304,26 @@ def test_role_can_not_delete_or_query(site):
     time.sleep(0.2)
     kinds = [k for k, _ in site.listener.samples[before:] if k == key]
     assert len(kinds) == 1, f"{site.variant.name}: a delete on {key} got through"
-    replies = list(site.sessions["cl"].get(f"{SITE}/**", timeout=0.5))
-    assert replies == [] or all(r.err is not None for r in replies)
+    # a queryable in the router's own session (no ACL between it and the router): a role's
+    # query must not reach it; a role's queryable must not be reached by the router's query
+    asked: list[str] = []
+    queryable = site.router.declare_queryable(f"{SITE}/**", lambda q: (asked.append(str(q.key_expr)),
+                                                                       q.reply(q.key_expr, b"answer")))
+    answered: list[str] = []
+    role_queryable = site.sessions["isn1"].declare_queryable(
+        f"{SITE}/isn/isn1/detections", lambda q: (answered.append(str(q.key_expr)), q.reply(q.key_expr, b"x")))
+    time.sleep(0.3)
+    try:
+        replies = [r for r in site.sessions["cl"].get(f"{SITE}/robot/bed1/state", timeout=1.0) if r.ok]
+        assert replies == [] and asked == [], f"{site.variant.name}: a query got through: {asked}"
+        replies = [r for r in site.router.get(f"{SITE}/isn/isn1/detections", timeout=1.0)
+                   if r.ok and r.ok.payload.to_bytes() == b"x"]
+        assert replies == [] and answered == [], f"{site.variant.name}: isn1's queryable answered"
+        # the router's own query reaches its own queryable: the probe itself works
+        assert [r for r in site.router.get(f"{SITE}/robot/bed1/state", timeout=1.0) if r.ok]
+    finally:
+        queryable.undeclare()
+        role_queryable.undeclare()
 
 
 def test_liveliness_tokens_only_under_own_name(site):
