@@ -8,38 +8,26 @@ appear) and the bed state, the bridge gets the commands (the bed moves)."""
 from __future__ import annotations
 
 import shutil
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sapcope.launcher import ProcessSpec, cli, free_port
 from sapcope.system import LocalSystem
+from sapcope.tls_loopback import loopback_tls
 from tests.conftest import REPO
 
 pytestmark = [pytest.mark.integration,
               pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")]
 SITE = REPO / "deploy" / "site.toml"
-TLS = REPO / "deploy" / "zenoh" / "tls"
 ROLE = {"central": "cl", "bridge": "bridge", "sim": "sim", "edge-isn1": "isn1", "edge-isn2": "isn2"}
 
 
-def _config(src: Path, dst: Path, certs: Path, role: str, port: int) -> Path:
-    text = src.read_text().replace("/etc/sapcope/tls/", f"{certs / role}/")
-    text = text.replace("tls/localhost:7447", f"tls/localhost:{port}").replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
-    dst.write_text(text)
-    return dst
-
-
 def test_system_runs_under_the_deployed_tls_acl(tmp_path):
-    certs = tmp_path / "certs"
-    subprocess.run(["sh", str(TLS / "make-certs.sh"), str(certs)], check=True, capture_output=True)
     port = free_port()
-    router_cfg = _config(TLS / "router-tls-acl.json5", tmp_path / "router.json5", certs, "router", port)
-    client = {role: _config(TLS / f"client-tls-{role}.json5", tmp_path / f"client-{role}.json5", certs, role, port)
-              for role in (*ROLE.values(), "monitor")}
+    client = loopback_tls(tmp_path / "tls", port)
+    router_cfg = client["router"]
     endpoint = f"tls/localhost:{port}"
     # the observer (this test's session) reads with the monitor's identity; each process
     # then sets its own config file (a later --set wins)

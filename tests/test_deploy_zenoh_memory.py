@@ -1,7 +1,7 @@
 """Memory stays flat while publishers connect, publish and leave (issue 13, item 7).
 
 A real router and a real central layer (separate OS processes) and 50 publishers, each a
-new Zenoh session that sends NodeDetections of 10 people (~20 kB) the central layer
+new Zenoh session that sends NodeDetections of 10 people (~60 kB) the central layer
 subscribes to, then closes. Cause of the growth this guards against: zenoh 1.10's
 shared-memory transport optimization (on by default) gives every publishing session a
 16 MiB pool that the router and each subscriber on the same host map and keep; SAP-CoPE
@@ -28,6 +28,7 @@ def _report(label: str, rows: list[dict]) -> None:
 def test_rss_flat_over_50_reconnecting_publishers(tmp_path):
     rows = run(50, 10, 10, shared_memory=False, log_dir=tmp_path / "logs", progress=False)
     _report("shared memory off", rows)
+    assert rows[-1]["delivered"] >= 0.9 * 50 * 10, "the publishers' messages did not flow"
     worst_router = max(r["router_delta_mb"] for r in rows)
     worst_central = max(r["central_delta_mb"] for r in rows)
     assert worst_router <= BOUND_MB, f"router grew {worst_router:.1f} MB"
