@@ -25,6 +25,7 @@ import pytest
 
 import zenoh
 
+from schemas import keys
 from sapcope.launcher import free_port
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
@@ -32,20 +33,23 @@ pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 ROLES = ("cl", "isn1", "isn2", "bridge", "sim", "monitor")
 SITE = "sapcope/ward1"
-# the key each role owns, for the "allowed publisher" half of every denial test
+# the key each role owns, for the "allowed publisher" half of every denial test; built
+# with schemas.keys and the process/source names the processes use, so a change of the key
+# layout that the ACL does not follow fails here
 OWNER = {
-    f"{SITE}/isn/isn1/detections": "isn1",
-    f"{SITE}/isn/isn2/detections": "isn2",
-    f"{SITE}/health/edge/isn1": "isn1",
-    f"{SITE}/health/edge/isn2": "isn2",
-    f"{SITE}/cl/tracks": "cl",
-    f"{SITE}/robot/bed1/cmd": "cl",
-    f"{SITE}/health/central/cl": "cl",
-    f"{SITE}/robot/bed1/state": "bridge",
-    f"{SITE}/health/bridge/bed1": "bridge",
-    f"{SITE}/sim/truth": "sim",
-    f"{SITE}/health/sim/world": "sim",
+    keys.detections("ward1", "isn1"): "isn1",
+    keys.detections("ward1", "isn2"): "isn2",
+    keys.health("ward1", "edge", "isn1"): "isn1",
+    keys.health("ward1", "edge", "isn2"): "isn2",
+    keys.tracks("ward1"): "cl",
+    keys.command("ward1", "bed1"): "cl",
+    keys.health("ward1", "central", "cl"): "cl",
+    keys.robot_state("ward1", "bed1"): "bridge",
+    keys.health("ward1", "bridge", "bed1"): "bridge",
+    keys.truth("ward1"): "sim",
+    keys.health("ward1", "sim", "world"): "sim",
 }
+assert all(k.startswith(SITE + "/") for k in OWNER)
 DENIED = [
     ("isn1", f"{SITE}/isn/isn2/detections"),
     ("isn1", f"{SITE}/health/edge/isn2"),
@@ -71,7 +75,8 @@ WILDCARD_DENIED = [
     ("isn1", f"{SITE}/robot/*/cmd"),
     ("isn1", f"{SITE}/isn/*/detections"),
 ]
-ALIVE = {"cl": "central/cl", "isn1": "edge/isn1", "isn2": "edge/isn2", "bridge": "bridge/bed1", "sim": "sim/world"}
+ALIVE = {"cl": ("central", "cl"), "isn1": ("edge", "isn1"), "isn2": ("edge", "isn2"), "bridge": ("bridge", "bed1"),
+         "sim": ("sim", "world")}
 
 
 # --------------------------------------------------------------------------- setup
@@ -329,9 +334,9 @@ def test_role_can_not_delete_or_query(site):
 def test_liveliness_tokens_only_under_own_name(site):
     """The bridge tells the central layer by its liveliness token: isn1 must not be able to
     declare `alive/central/cl` (nor anybody a token outside their own name)."""
-    expected = {f"{SITE}/alive/{name}" for name in ALIVE.values()}
+    expected = {keys.alive("ward1", *name) for name in ALIVE.values()}
     forged = {f"{SITE}/alive/central/cl-forged", f"{SITE}/alive/bridge/bed2"}
-    tokens = [site.sessions[role].liveliness().declare_token(f"{SITE}/alive/{name}") for role, name in ALIVE.items()]
+    tokens = [site.sessions[role].liveliness().declare_token(keys.alive("ward1", *name)) for role, name in ALIVE.items()]
     tokens += [site.sessions["isn1"].liveliness().declare_token(k) for k in sorted(forged)]
     tokens.append(site.sessions["monitor"].liveliness().declare_token(f"{SITE}/alive/monitor/x"))
     forged.add(f"{SITE}/alive/monitor/x")

@@ -15,6 +15,7 @@ import pytest
 
 from bench.zenoh_memory import run
 
+pytestmark = pytest.mark.integration
 BOUND_MB = 20.0
 
 
@@ -35,7 +36,6 @@ def test_rss_flat_over_50_reconnecting_publishers(tmp_path):
     assert worst_central <= BOUND_MB, f"central layer grew {worst_central:.1f} MB"
 
 
-@pytest.mark.filterwarnings("ignore")
 def test_control_shared_memory_on_grows(tmp_path):
     """zenoh's default: a handful of publishers already cost more than the bound."""
     rows = run(3, 5, 10, shared_memory=True, log_dir=tmp_path / "logs", progress=False)
