@@ -81,31 +81,13 @@ ALIVE = {"cl": ("central", "cl"), "isn1": ("edge", "isn1"), "isn2": ("edge", "is
 
 # --------------------------------------------------------------------------- setup
 
-def _openssl(*args: str) -> None:
-    subprocess.run(["openssl", *args], check=True, capture_output=True)
-
-
-def _issue(ca_dir: Path, out: Path, cn: str) -> None:
-    """A client certificate CN=cn signed by the CA in ca_dir (an identity make-certs.sh did not issue)."""
-    out.mkdir(parents=True, exist_ok=True)
-    key, csr, crt = out / f"{cn}-key.pem", out / f"{cn}.csr", out / f"{cn}.pem"
-    _openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", str(key))
-    _openssl("req", "-new", "-key", str(key), "-subj", f"/CN={cn}", "-out", str(csr))
-    ext = out / "ext.cnf"
-    ext.write_text(f"basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\n"
-                   f"extendedKeyUsage=clientAuth\nsubjectAltName=DNS:{cn}\n")
-    _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca_dir / "ca.pem"), "-CAkey", str(ca_dir / "ca-key.pem"),
-             "-CAcreateserial", "-CAserial", str(out / "ca.srl"), "-days", "2", "-sha256",
-             "-extfile", str(ext), "-out", str(crt))
-    shutil.copy(ca_dir / "ca.pem", out / "ca.pem")
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("pki")
     subprocess.run(["sh", str(DEPLOY / "tls" / "make-certs.sh"), str(root / "site")], check=True, capture_output=True)
     # an identity from the site CA whose common name is no role, and a foreign CA's "cl"
-    _issue(root / "site" / "ca", root / "site" / "intruder", "intruder")
+    subprocess.run(["sh", str(DEPLOY / "tls" / "make-certs.sh"), "--issue", str(root / "site"), "intruder"],
+                   check=True, capture_output=True)
     subprocess.run(["sh", str(DEPLOY / "tls" / "make-certs.sh"), str(root / "foreign")], check=True, capture_output=True)
     return root
 
@@ -502,6 +484,22 @@ def test_make_certs_writes_one_directory_per_host(pki):
     # the CA refuses to be issued twice over the same directory
     again = subprocess.run(["sh", str(DEPLOY / "tls" / "make-certs.sh"), str(site)], capture_output=True, text=True)
     assert again.returncode != 0 and "refusing" in again.stderr
+
+
+def test_make_certs_issue_adds_a_host_with_the_existing_ca(pki, tmp_path):
+    script = str(DEPLOY / "tls" / "make-certs.sh")
+    site = pki / "site"
+    # issued by the fixture with --issue: same CA, its own directory, nothing else touched
+    d = site / "intruder"
+    assert sorted(p.name for p in d.iterdir()) == ["ca.pem", "install.sh", "intruder-key.pem", "intruder.pem"]
+    subprocess.run(["openssl", "verify", "-CAfile", str(site / "ca" / "ca.pem"), str(d / "intruder.pem")],
+                   check=True, capture_output=True)
+    twice = subprocess.run(["sh", script, "--issue", str(site), "intruder"], capture_output=True, text=True)
+    assert twice.returncode != 0 and "exists" in twice.stderr
+    no_ca = subprocess.run(["sh", script, "--issue", str(tmp_path / "empty"), "isn3"], capture_output=True, text=True)
+    assert no_ca.returncode != 0 and "no CA" in no_ca.stderr
+    bad = subprocess.run(["sh", script, "--issue", str(site), "../x"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "bad role" in bad.stderr
 
 
 def test_install_script_installs_only_its_host(pki, tmp_path):

@@ -3,6 +3,11 @@
 # (router-tls-acl.json5 on the router, client-tls-<role>.json5 on each client).
 #
 #   sh deploy/zenoh/tls/make-certs.sh OUTDIR [ROUTER_HOSTNAME_OR_IP ...]
+#   sh deploy/zenoh/tls/make-certs.sh --issue OUTDIR ROLE [ROLE ...]
+#
+# The first form creates the site CA and every host's identity; the second issues more
+# client identities (a new ceiling node isn3, a renewal after deleting OUTDIR/ROLE) with
+# the existing CA in OUTDIR/ca.
 #
 # OUTDIR/ca/            ca.pem, ca-key.pem: the site CA. ca-key.pem never leaves this
 #                       directory (keep it offline; it is needed again only to issue or renew).
@@ -23,32 +28,61 @@
 # root:${SAPCOPE_GROUP:-sapcope} 0750, certificates 0644, the key root:sapcope 0640 (the
 # service user reads it through its group; nobody else can).
 set -eu
-out=${1:?usage: make-certs.sh OUTDIR [ROUTER_HOSTNAME_OR_IP ...]}
+usage="usage: make-certs.sh OUTDIR [ROUTER_HOSTNAME_OR_IP ...] | make-certs.sh --issue OUTDIR ROLE [ROLE ...]"
+mode=site
+if [ "${1:-}" = "--issue" ]; then
+  mode=issue
+  shift
+fi
+out=${1:?$usage}
 shift
-roles=${SAPCOPE_ROLES:-cl isn1 isn2 bridge sim monitor}
 days=${SAPCOPE_CERT_DAYS:-825}
-sans="DNS:localhost,IP:127.0.0.1"
-for name in "$@"; do
-  case $name in
-    *[!0-9.]*) sans="$sans,DNS:$name" ;;
-    *) sans="$sans,IP:$name" ;;
+if [ "$mode" = issue ]; then
+  [ $# -gt 0 ] || { echo "$usage" >&2; exit 2; }
+  roles=$*
+else
+  roles=${SAPCOPE_ROLES:-cl isn1 isn2 bridge sim monitor}
+  sans="DNS:localhost,IP:127.0.0.1"
+  for name in "$@"; do
+    case $name in
+      *[!0-9.]*) sans="$sans,DNS:$name" ;;
+      *) sans="$sans,IP:$name" ;;
+    esac
+  done
+fi
+for role in $roles; do
+  case $role in
+    ca|router|*[!A-Za-z0-9_.-]*) echo "make-certs.sh: bad role name '$role'" >&2; exit 2 ;;
   esac
 done
 umask 077
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 ca="$out/ca"
-if [ -e "$ca/ca-key.pem" ]; then
-  echo "make-certs.sh: $ca/ca-key.pem exists; refusing to replace the site CA (use a new OUTDIR)" >&2
-  exit 2
+if [ "$mode" = issue ]; then
+  if [ ! -e "$ca/ca-key.pem" ]; then
+    echo "make-certs.sh: no CA in $ca (create the site first: make-certs.sh OUTDIR ...)" >&2
+    exit 2
+  fi
+  for role in $roles; do
+    if [ -e "$out/$role" ]; then
+      echo "make-certs.sh: $out/$role exists; remove it first to re-issue $role" >&2
+      exit 2
+    fi
+  done
+else
+  if [ -e "$ca/ca-key.pem" ]; then
+    echo "make-certs.sh: $ca/ca-key.pem exists; refusing to replace the site CA (add hosts with --issue)" >&2
+    exit 2
+  fi
+  mkdir -p "$ca"
+  openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$ca/ca-key.pem" 2>/dev/null
+  openssl req -x509 -new -key "$ca/ca-key.pem" -sha256 -days "$days" -subj "/CN=sapcope-site-ca" \
+    -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign,cRLSign" \
+    -out "$ca/ca.pem"
+  chmod 644 "$ca/ca.pem"
+  chmod 600 "$ca/ca-key.pem"
 fi
-mkdir -p "$ca"
-openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$ca/ca-key.pem" 2>/dev/null
-openssl req -x509 -new -key "$ca/ca-key.pem" -sha256 -days "$days" -subj "/CN=sapcope-site-ca" \
-  -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign,cRLSign" \
-  -out "$ca/ca.pem"
-chmod 644 "$ca/ca.pem"
-chmod 600 "$ca/ca-key.pem"
 
 # issue ROLE EXTENSIONS: OUTDIR/ROLE/{ROLE.pem,ROLE-key.pem,ca.pem,install.sh}
 issue() {
@@ -83,18 +117,21 @@ EOF
   chmod 700 "$dir"
 }
 
-issue router "basicConstraints=CA:FALSE
+if [ "$mode" = site ]; then
+  issue router "basicConstraints=CA:FALSE
 keyUsage=critical,digitalSignature
 extendedKeyUsage=serverAuth,clientAuth
 subjectAltName=$sans"
+fi
 
 for role in $roles; do
-  case $role in
-    ca|router|*[!A-Za-z0-9_.-]*|'') echo "make-certs.sh: bad role name '$role'" >&2; exit 2 ;;
-  esac
   issue "$role" "basicConstraints=CA:FALSE
 keyUsage=critical,digitalSignature
 extendedKeyUsage=clientAuth
 subjectAltName=DNS:$role"
 done
-echo "site CA in $out/ca (keep ca-key.pem there); one directory per host: router $roles"
+if [ "$mode" = site ]; then
+  echo "site CA in $out/ca (keep ca-key.pem there); one directory per host: router $roles"
+else
+  echo "issued with the CA in $out/ca: $roles (each needs a subject and policy in the router's ACL)"
+fi
