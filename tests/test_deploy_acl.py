@@ -340,10 +340,11 @@ def test_liveliness_tokens_only_under_own_name(site):
 
 def test_roles_receive_what_they_consume(site):
     """The real consumers (not only the monitor) get their inputs: detections at the
-    central layer, commands at the bridge, robot state at the central layer and the world,
-    truth at the edge nodes (simulated sources)."""
+    central layer, commands and tracks (its separation monitor) at the bridge, robot state at
+    the central layer and the world, truth at the edge nodes (simulated sources)."""
     flows = [("isn1", f"{SITE}/isn/isn1/detections", "cl"), ("isn2", f"{SITE}/isn/isn2/detections", "cl"),
-             ("cl", f"{SITE}/robot/bed1/cmd", "bridge"), ("bridge", f"{SITE}/robot/bed1/state", "cl"),
+             ("cl", f"{SITE}/robot/bed1/cmd", "bridge"), ("cl", f"{SITE}/cl/tracks", "bridge"),
+             ("bridge", f"{SITE}/robot/bed1/state", "cl"),
              ("bridge", f"{SITE}/robot/bed1/state", "sim"), ("sim", f"{SITE}/sim/truth", "isn1")]
     got: dict[tuple[str, str], list[bytes]] = {}
     subs = []
