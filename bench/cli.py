@@ -17,6 +17,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "capture": ("bench.capture", "age of the frame used: 25 fps loopback stream read at 10 Hz, grab thread vs none"),
     "detector": ("bench.detector", "YOLO-pose head on CPU: TorchScript vs ONNX Runtime, same tiny model"),
     "planner": ("bench.planner", "the paper's planning table: SFM, MPC+PF and the proposed MPC"),
+    "crowd": ("bench.crowd", "the planner among people who do not yield: recorded crowd windows, blind sim replays"),
     "pareto": ("bench.pareto", "clearance vs travel time of the proposed MPC and MPC+PF over their field weight"),
     "zenoh_memory": ("bench.zenoh_memory", "router and central-layer RSS over 50 reconnecting publishers"),
 }

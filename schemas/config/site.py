@@ -19,6 +19,7 @@ from schemas.config.calibration_file import import_calibration_files, resolve_si
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import NodeConfig
 from schemas.config.sim import SimConfig
 from schemas.config.tracking import CentralConfig, TrackerConfig
@@ -39,6 +40,7 @@ class SiteConfig(Section):
     mpc: MPCConfig = MPCConfig()
     ps_field: PSFieldConfig = PSFieldConfig()
     baselines: BaselinesConfig = BaselinesConfig()
+    safety: SafetyConfig = SafetyConfig()
     perception: PerceptionConfig = PerceptionConfig()
     tracker: TrackerConfig = TrackerConfig()
     central: CentralConfig = CentralConfig()
