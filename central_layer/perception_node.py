@@ -93,8 +93,9 @@ class PerceptionLoop:
         node = str(msg.node_id)
         stamp_s = float(msg.header.capture_ns) / NS
         points = (msg.joints[msg.joints_valid], msg.view_mean[msg.view_valid], msg.lidar_mean[msg.lidar_valid])
+        covs = (msg.pose_cov, msg.robot_pose_cov, msg.view_cov[msg.view_valid], msg.lidar_cov[msg.lidar_valid])
         verdict = self.screen.check(node, stamp_s, float(arrival_s), pose=msg.pose, robot_pose=msg.robot_pose,
-                                    points=points)
+                                    points=points, covariances=covs)
         if verdict.reason is not None:
             self._reject("detections", verdict.reason, f"node {node!r} stamp {stamp_s - float(arrival_s):+.3f} s "
                          f"{self.screen.detail}")

@@ -16,7 +16,11 @@ tracker corrects (`tracker.clock_max_offset_s`), `h` its history
   favourable offset leaves it older than anything the tracker can re-filter;
 - ``outside_map``: any position (person, valid joint or Gaussian mean, robot)
   farther than `map_reject_m` outside the hallway's rectangles: no camera of
-  the site looks there (people at 1e9 m).
+  the site looks there (people at 1e9 m);
+- ``bad_covariance``: a covariance (person or robot pose, valid Gaussians) that
+  is not symmetric positive semi-definite, `C != C^T` or `lambda_min(C) < 0`
+  (tolerance 1e-9 |C|): no sensor measures with negative variance, and such a
+  matrix stamped ahead within the bound cost the tracker a real person.
 
 Inside a believed message single persons are dropped (`Verdict.keep`), the
 rest of the frame is used, and the drops are counted by reason:
@@ -58,8 +62,21 @@ FUTURE_STAMP = "future_stamp"
 TOO_OLD = "too_old"
 OUTSIDE_MAP = "outside_map"
 TOO_FAST = "too_fast"
+BAD_COVARIANCE = "bad_covariance"
 ROBOT_JUMP = "robot_jump"
-REASONS = (UNKNOWN_NODE, FUTURE_STAMP, TOO_OLD, OUTSIDE_MAP, TOO_FAST, ROBOT_JUMP)
+REASONS = (UNKNOWN_NODE, FUTURE_STAMP, TOO_OLD, OUTSIDE_MAP, BAD_COVARIANCE, TOO_FAST, ROBOT_JUMP)
+
+
+def psd(cov: np.ndarray) -> bool:
+    """Every matrix of `cov (..., n, n)` symmetric positive semi-definite (tolerance 1e-9 of its scale)."""
+    c = np.asarray(cov, dtype=float)
+    if c.size == 0:
+        return True
+    c = c.reshape(-1, c.shape[-2], c.shape[-1])
+    scale = np.maximum(np.abs(c).max(axis=(1, 2)), 1e-300)
+    if np.any(np.abs(c - np.swapaxes(c, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale):
+        return False
+    return bool(np.all(np.linalg.eigvalsh(c)[:, 0] >= -1e-9 * scale))
 
 _AHEAD_JITTER_S = 0.2
 _SPEED_CHECK_MAX_DT_S = 2.0
@@ -107,7 +124,7 @@ class DetectionScreen:
         return True
 
     def check(self, node_id: str, stamp_s: float, now_s: float, *, pose: np.ndarray, robot_pose: np.ndarray,
-              points: tuple[np.ndarray, ...] = ()) -> Verdict:
+              points: tuple[np.ndarray, ...] = (), covariances: tuple[np.ndarray, ...] = ()) -> Verdict:
         """`pose (P, 3)` people [x, y, yaw], `robot_pose (R, 3)`, `points` further `(N, 3)` positions
         (valid joints, Gaussian means) that must lie near the map. A believed frame is remembered."""
         people = np.asarray(pose, dtype=float).reshape(-1, 3)[:, :2]
@@ -128,6 +145,10 @@ class DetectionScreen:
         xy = np.concatenate([people, robots, *(np.asarray(p, dtype=float).reshape(-1, 3)[:, :2] for p in points)])
         if self._outside(xy, "position"):
             return reject(OUTSIDE_MAP)
+        for k, c in enumerate(covariances):
+            if not psd(c):
+                self.detail = f"covariances[{k}]"
+                return reject(BAD_COVARIANCE)
         on_map = self.hallway.inside(people, -self.cfg.map_margin_m) if len(people) else none
         keep = on_map.copy()
         last = self._last.get(node_id)

@@ -151,6 +151,17 @@ def test_detection_screen_rejects(kw, reason):
     assert _check(_screen(), **kw) == reason
 
 
+def test_detection_screen_rejects_a_covariance_no_sensor_can_have():
+    s = _screen()
+    pose = np.array([[3.0, 0.0, 0.0]])
+    for bad in (-np.ones((1, 3, 3)), np.array([[[1.0, 2.0, 0], [0, 1.0, 0], [0, 0, 1.0]]])):
+        v = s.check("isn1", T0, T0 + 0.05, pose=pose, robot_pose=np.zeros((0, 3)), covariances=(bad,))
+        assert v.reason == pl.BAD_COVARIANCE
+    ok = s.check("isn1", T0, T0 + 0.05, pose=pose, robot_pose=np.zeros((0, 3)),
+                 covariances=(np.diag([0.01, 0.01, 0.1])[None], np.zeros((1, 3, 3))))
+    assert ok.reason is None
+
+
 def test_detection_screen_believes_ordinary_frames_late_ones_and_offsets_it_corrects():
     s = _screen()
     assert _check(s) is None
