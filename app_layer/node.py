@@ -242,7 +242,11 @@ class BridgeNode:
     def run(self) -> int:
         from schemas.messages import Health, PlanCommand, RobotState
 
+        from sapcope.sd_notify import notifier
+
+        sd = notifier()
         keys, site = self._keys, self.site.site
+        self._bus.stop = self.stop_event  # SIGTERM while waiting for the router ends the wait
         with self._bus as bus:
             bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command)
             state_pub = bus.publisher(keys.robot_state(site, self.robot_id), RobotState)
@@ -257,6 +261,7 @@ class BridgeNode:
                 self.robot_id, self.cfg.driver, ",".join(self.cfg.allowed_sources), self.cfg.watchdog_timeout_s,
             )
             print(f"bridge running: robot {self.robot_id} on site {site}", flush=True)
+            sd.ready(f"bridge running: robot {self.robot_id}")
             stopping_since = None
             while True:
                 now = time.monotonic()
@@ -281,6 +286,7 @@ class BridgeNode:
                     state_pub.put(self.robot_state(time.time_ns()))
                     health_pub.put(self.health())
                     break
+                sd.tick()  # systemd's watchdog: this loop is alive
                 k += 1
                 sleep = start + k * period - time.monotonic()
                 if sleep > 0:
@@ -349,8 +355,10 @@ def main(argv: list[str] | None = None) -> int:
         else:
             driver = make_driver(bridge, site.robot)
     except DriverError as exc:
+        from sapcope.exit_codes import EXIT_DEVICE
+
         print(f"sapcope bridge: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_DEVICE
     node = BridgeNode(site, bridge, driver, stats_json=args.stats_json)
     node.stop_event = stop_event()  # SIGTERM / SIGINT: controlled stop
     signal.signal(signal.SIGUSR1, lambda *_: node.request_estop(True))

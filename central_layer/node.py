@@ -62,7 +62,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
         except Exception as exc:  # the planner is another team's core: perception keeps running without it
             log.error("planner unavailable (%s): publishing tracks only", exc)
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
-    with Bus(site.zenoh, site=site.site, process="central", source="cl") as bus:
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
+    with Bus(site.zenoh, site=site.site, process="central", source="cl", stop=stop) as bus:
         det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
         state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState)
         tracks_pub = bus.publisher(keys.tracks(site.site), Tracks)
@@ -77,6 +80,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
         errors = 0
         log.info("central layer up: mode %s, tracks %.0f Hz, planner %s", loop.mode, central.publish_rate_hz,
                  "on" if planner else "off")
+        sd.ready("central layer up")
         while not stop.is_set():
             now = time.time_ns()
             if t_end is not None and now >= t_end:
@@ -127,6 +131,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                 errors += 1
                 loop.counters["tick_errors"] = errors
                 log.exception("central loop iteration failed (%d so far)", errors)
+            sd.tick()  # systemd's watchdog: this loop is alive
             wait_ns = next_pub - time.time_ns()
             stop.wait(min(max(wait_ns / NS, 0.0), 0.005))  # at most 5 ms: frames are acted on promptly
     return 0

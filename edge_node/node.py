@@ -106,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     cam_status = {c.id: "starting" for c in node.cameras}
     t_end = None if args.duration is None else time.monotonic() + args.duration
 
-    with Bus(site.zenoh, site=site.site, process="edge", source=node.id) as bus:
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
+    with Bus(site.zenoh, site=site.site, process="edge", source=node.id, stop=stop) as bus:
         pub = bus.publisher(keys.detections(site.site, node.id), NodeDetections)
         health = HealthReporter(bus, period_s=1.0)
         if sim_mode:
@@ -117,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             get = _real_input(site, node, cam_status)
         log.info("edge %s up (%s mode, %.1f Hz, cameras %s)", node.id, "sim" if sim_mode else "real",
                  node.camera_rate_hz, [c.id for c in node.cameras])
+        sd.ready(f"edge {node.id} up")
         # Frames are triggered on a common time grid (multiples of the period
         # since the epoch), as PTP-synchronised camera triggers are on real
         # nodes: every node captures at the same instants, so the central layer
@@ -141,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
             bad = [v for v in cam_status.values() if v not in ("ok", "starting")]
             health.tick(status="ok" if not bad else ("failed" if len(bad) == len(cam_status) else "degraded"),
                         counters=counters, detail=dict(cam_status))
+            sd.tick()  # systemd's watchdog: this loop is alive
             stop.wait(period - time.time() % period)  # the next grid instant; a missed one is skipped
         health.tick(status="ok", counters=counters, detail=dict(cam_status), force=True)
     log.info("edge %s stopped: %s", node.id, counters)
@@ -181,7 +186,9 @@ def _real_input(site, node, cam_status: dict):
     sources, detectors = [], []
     for c in node.cameras:
         if c.source is None:
-            raise ValueError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
+            from schemas.errors import ConfigError
+
+            raise ConfigError(f"camera {c.id}: real mode needs nodes.cameras.source (device index, URL or file)")
         sources.append(CameraSource(c.source, c.id))
         detectors.append(make_detector(site.perception.detector, c, site.perception.sim_noise))
     lidar = LidarReplaySource(node.lidar.replay, node.lidar) if node.lidar and node.lidar.replay else None

@@ -90,7 +90,9 @@ class LidarReplaySource:
     def __init__(self, path: str | Path, cfg: LidarConfig, angular_step_rad: float | None = None) -> None:
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"LiDAR replay file {path} does not exist")
+            from sapcope.exit_codes import MissingResource
+
+            raise MissingResource(f"LiDAR replay file {path} does not exist")
         with np.load(path, allow_pickle=False) as f:
             missing = {"t", "counts", "points"} - set(f.files)
             if missing:

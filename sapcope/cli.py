@@ -83,15 +83,18 @@ def main(argv: list[str] | None = None) -> int:
     module = import_command(COMMANDS[args.command][0], f"sapcope {args.command}")
     if module is None:
         return 2
-    from schemas.errors import ConfigError
+    from sapcope.exit_codes import exit_code
 
     try:
         return int(module.main(rest) or 0)
-    except ConfigError as exc:
-        print(f"sapcope {args.command}: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # the unrecoverable ones get one line and their own code (sapcope/exit_codes.py)
+        code = exit_code(exc)
+        if code is None:
+            raise
+        print(f"sapcope {args.command}: {exc}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

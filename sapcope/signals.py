@@ -11,6 +11,10 @@ def stop_event() -> threading.Event:
     stop = threading.Event()
 
     def _handler(signum: int, frame: object) -> None:
+        from sapcope.sd_notify import notifier
+
+        if not stop.is_set():
+            notifier().stopping()  # systemd: the stop is under way (no-op outside systemd)
         stop.set()
 
     signal.signal(signal.SIGTERM, _handler)

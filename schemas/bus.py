@@ -45,7 +45,7 @@ import zenoh
 from schemas import keys
 from schemas.codec import MAX_PAYLOAD_BYTES, decode, encode
 from schemas.config.zenoh import ZenohConfig
-from schemas.errors import DecodeError
+from schemas.errors import BusError, BusStopped, DecodeError
 from schemas.messages import Message
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,75 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         # without operator action.
         conf.insert_json5("connect/exit_on_failure", json.dumps({"client": False, "peer": False}))
         conf.insert_json5("connect/timeout_ms", json.dumps({"client": 0, "peer": 0}))
+        # Once connected, a lost router is retried every 0.1 s growing to
+        # RETRY_MAX_S (zenoh's default grows to 4 s): a restarted router is
+        # rejoined within about a second.
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 100, "period_max_ms": int(RETRY_MAX_S * 1000), "period_increase_factor": 2}))
     return conf
+
+
+# -- connect and wait ---------------------------------------------------------------
+# A client can not open a session while no router answers (zenoh raises at
+# once), so Bus.open retries with a bounded exponential backoff
+#     delay_k = min(RETRY_INIT_S * 2**k, RETRY_MAX_S)
+# logging the first failure at once and then one line per WAIT_LOG_EVERY_S,
+# until the router answers or the bus's ``stop`` event is set. Any other
+# failure (a config file zenoh rejects, unreadable TLS material) is
+# unrecoverable: BusError with zenoh's first line.
+RETRY_INIT_S = 0.1
+RETRY_MAX_S = 1.0
+WAIT_LOG_EVERY_S = 10.0
+
+
+def _router_unreachable(exc: Exception) -> bool:
+    return "Unable to connect" in str(exc)
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text.split(" at /")[0].strip()  # zenoh appends the Rust source location
+
+
+def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what: str = "bus",
+                 clock: Callable[[], float] = time.monotonic) -> zenoh.Session:
+    """A zenoh session of ``cfg``, waiting for the router (see above).
+
+    Raises BusError if the session can not be opened for a reason other than
+    an unreachable router, BusStopped if ``stop`` is set while waiting.
+    """
+    from sapcope.sd_notify import notifier  # systemd's watchdog keeps being fed while we wait
+
+    t0 = clock()
+    delay = RETRY_INIT_S
+    next_log = t0
+    attempts = 0
+    where = ", ".join(cfg.connect) or "the configured endpoints"
+    while True:
+        attempts += 1
+        try:
+            conf = zenoh_config(cfg)
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if not _router_unreachable(exc) or cfg.mode == "router":
+                raise BusError(f"{what}: cannot open the zenoh session: {_first_line(exc)}") from None
+            now = clock()
+            if now >= next_log:
+                log.warning("%s: no zenoh router at %s yet (%d attempts, %.0f s); retrying every <= %.1f s",
+                            what, where, attempts, now - t0, RETRY_MAX_S)
+                notifier().status(f"waiting for the zenoh router at {where}")
+                next_log = now + WAIT_LOG_EVERY_S
+            notifier().ready()  # started: waiting for the router is this service's normal state
+            notifier().tick()
+            if stop is None:
+                time.sleep(delay)
+            elif stop.wait(delay):
+                raise BusStopped(f"{what}: stopped while waiting for the zenoh router at {where}") from None
+            delay = min(delay * 2.0, RETRY_MAX_S)
+            continue
+        if attempts > 1:
+            log.info("%s: connected to the zenoh router at %s after %.1f s", what, where, clock() - t0)
+        return session
 
 
 class _RateLimitedLog:
@@ -271,6 +339,7 @@ class Bus:
         source: str,
         clock: Callable[[], int] = time.time_ns,
         alive_token: bool = True,
+        stop: threading.Event | None = None,
     ) -> None:
         self.site = keys.check_name(site, "site")
         self.process = keys.check_name(process, "process")
@@ -278,6 +347,7 @@ class Bus:
         self.clock = clock
         self._zenoh_cfg = zenoh_cfg
         self._alive_token = alive_token
+        self.stop = stop  # set while waiting for the router: open() gives up (BusStopped)
         self._session: zenoh.Session | None = None
         self._token: zenoh.LivelinessToken | None = None
         self._pid = os.getpid()
@@ -286,7 +356,7 @@ class Bus:
 
     def open(self) -> "Bus":
         self._pid = os.getpid()
-        self._session = zenoh.open(zenoh_config(self._zenoh_cfg))
+        self._session = open_session(self._zenoh_cfg, stop=self.stop, what=f"{self.process}/{self.source}")
         if self._alive_token:
             self._token = self._session.liveliness().declare_token(keys.alive(self.site, self.process, self.source))
         return self
@@ -345,9 +415,15 @@ def run_router(zenoh_cfg: ZenohConfig, stop: threading.Event, *, site: str = "ro
     """Run a Zenoh router in this process until ``stop`` is set."""
     if zenoh_cfg.mode != "router":
         zenoh_cfg = zenoh_cfg.model_copy(update={"mode": "router"})
-    with zenoh.open(zenoh_config(zenoh_cfg)):
-        log.info("zenoh router listening on %s", ", ".join(zenoh_cfg.listen) or "the default endpoint")
-        stop.wait()
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
+    with open_session(zenoh_cfg, what="router"):
+        where = ", ".join(zenoh_cfg.listen) or "the default endpoint"
+        log.info("zenoh router listening on %s", where)
+        sd.ready(f"listening on {where}")
+        while not stop.wait(0.5 if sd.watchdog_s is None else min(0.5, sd.watchdog_s / 4)):
+            sd.tick()
 
 
 class HealthReporter:

@@ -23,3 +23,12 @@ class EncodeError(ValueError):
 
 class ConfigError(ValueError):
     """The site configuration is invalid; the message names the key(s)."""
+
+
+class BusError(ConnectionError):
+    """The Zenoh session can not be opened for a reason waiting will not fix
+    (a config file zenoh rejects, unreadable TLS material)."""
+
+
+class BusStopped(ConnectionError):
+    """The process was asked to stop while it waited for its router."""

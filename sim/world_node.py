@@ -195,7 +195,10 @@ class WorldNode:
 
         cfg = self.site.sim
         site = self.site.site
-        with Bus(self.site.zenoh, site=site, process="sim", source="world") as bus:
+        from sapcope.sd_notify import notifier
+
+        sd = notifier()
+        with Bus(self.site.zenoh, site=site, process="sim", source="world", stop=self.stop_event) as bus:
             truth_pub = bus.publisher(keys.truth(site), WorldTruth)
             health_pub = bus.publisher(keys.health(site, "sim", "world"), Health)
             state_sub = bus.subscriber(keys.robot_state(site, self.robot_id), RobotState)
@@ -240,6 +243,7 @@ class WorldNode:
                     next_health = now + 1.0
                 if result is not None:
                     break
+                sd.tick()  # systemd's watchdog: this loop is alive
                 time.sleep(max(0.0, min(dt, next_truth - time.monotonic())))
             if result is not None:  # tell everyone the scenario is over, for half a second
                 end = time.monotonic() + 0.5

@@ -110,13 +110,15 @@ class TorchScriptPoseDetector:
     def __init__(self, model_path: str | Path, *, input_size: int = 640, conf_threshold: float = 0.25,
                  iou_threshold: float = 0.5, keypoint_threshold: float = 0.3, robot_class: bool = True,
                  camera_id: str = "", device: str = "cpu") -> None:
+        from sapcope.exit_codes import MissingResource
+
         try:
             import torch
         except ImportError as exc:  # pragma: no cover - depends on the install
-            raise ImportError("the torchscript detector needs torch: pip install 'sap-cope[torch]'") from exc
+            raise MissingResource("the torchscript detector needs torch: pip install 'sap-cope[torch]'") from exc
         path = Path(model_path)
         if not path.is_file():
-            raise FileNotFoundError(f"TorchScript model {path} does not exist (perception.detector.model_path)")
+            raise MissingResource(f"TorchScript model {path} does not exist (perception.detector.model_path)")
         self._torch = torch
         self.model = torch.jit.load(str(path), map_location=device).eval()
         self.device = device

@@ -8,6 +8,7 @@ file fails with a :class:`ConfigError` whose lines name each offending key
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +107,7 @@ def site_from_dict(data: dict[str, Any], *, origin: str = "<dict>") -> SiteConfi
         raise ConfigError(_format(origin, exc)) from None
 
 
-def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> SiteConfig:
+def load_site(path: str | Path, overrides: Sequence[str | tuple[str, Any]] = ()) -> SiteConfig:
     """Load and validate a site TOML file, then apply ``section.key=value`` overrides.
 
     Relative file paths in the config (``zenoh.config_file``, model paths)
@@ -123,8 +124,8 @@ def load_site(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    for override in overrides:
-        _set_dotted(data, *parse_override(override))
+    for override in overrides:  # 'section.key=value' text, or an already parsed (dotted, value) pair
+        _set_dotted(data, *(override if isinstance(override, tuple) else parse_override(override)))
     config_file = data.get("zenoh", {}).get("config_file")
     if isinstance(config_file, str) and not Path(config_file).is_absolute():
         data["zenoh"]["config_file"] = str((path.parent / config_file).resolve())
