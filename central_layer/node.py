@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 
@@ -163,6 +164,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         site = site_from_args(a)
     except (ValueError, OSError) as exc:
-        print(f"sapcope central: {exc}")
+        print(f"sapcope central: {exc}", file=sys.stderr)
         return 2
     return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)

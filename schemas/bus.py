@@ -121,6 +121,12 @@ def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what:
     """
     from sapcope.sd_notify import notifier  # systemd's watchdog keeps being fed while we wait
 
+    if cfg.config_file is not None:
+        try:
+            with open(cfg.config_file, "rb"):
+                pass
+        except OSError as exc:
+            raise BusError(f"{what}: zenoh config file {cfg.config_file}: {exc.strerror}") from None
     t0 = clock()
     delay = RETRY_INIT_S
     next_log = t0
