@@ -266,11 +266,11 @@ def systemd_command(site: Site, unit: str, instance: str | None, *, read_only: b
         example = DEPLOY / "env" / Path(path).name
         assert example.exists(), f"{name}: EnvironmentFile={path} has no example deploy/env/{example.name}"
         env.update(parse_environment_file(example.read_text()))
+    env = {k: site.host_path(v) for k, v in env.items()}  # (the mapping touches no quote or blank)
     (exec_start,) = service["ExecStart"]
     argv = expand_exec(exec_start, env, unit_name=name, instance=instance)
     assert argv[0] == "/opt/sapcope/venv/bin/sapcope", f"{name}: ExecStart runs {argv[0]}"
     argv[0] = str(VENV_SAPCOPE)
-    env = {k: site.host_path(v) for k, v in env.items()}
     if env.get("SAPCOPE_SET_BRIDGE__DRIVER") == "serial":
         env["SAPCOPE_SET_BRIDGE__SERIAL_PORT"] = site.serial_port()
     writable = [site.host_path(p) for p in _writable_dirs(service)]
