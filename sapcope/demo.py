@@ -145,6 +145,7 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     failure: str | None = None
+    interrupted: int | None = None  # the exit code of a SIGINT/SIGTERM/SIGHUP: metrics.json is still written
     started = time.monotonic()
     print(f"demo: scenario {scenario}, {len(site.nodes)} edge nodes"
           + (f", edge links delayed {args.delay_ms:g} +- {args.jitter_ms:g} ms" if args.delay_ms or args.jitter_ms else ""),
@@ -175,7 +176,9 @@ def main(argv: list[str]) -> int:
         except ProcessFailed as exc:
             failure = str(exc)
         except KeyboardInterrupt:
-            failure = "interrupted"
+            failure, interrupted = "interrupted", 130
+        except SystemExit as exc:  # the launcher's SIGTERM/SIGHUP handler (it stopped the processes)
+            failure, interrupted = "interrupted", int(exc.code) if isinstance(exc.code, int) else 1
         finally:
             codes = system.close()
     left = [name for name, pid in system.launcher.pids().items() if _exists(pid)]
@@ -184,6 +187,7 @@ def main(argv: list[str]) -> int:
     metrics["seed"] = site.sim.seed
     metrics["delay_ms"], metrics["jitter_ms"] = args.delay_ms, args.jitter_ms
     metrics["failure"] = failure
+    metrics["interrupted"] = interrupted is not None
     metrics["processes_left_behind"] = left
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
     if rec.t:
@@ -195,5 +199,7 @@ def main(argv: list[str]) -> int:
     print(f"demo: run folder {out}/ (metrics.json, trajectory.png, logs/)")
     if failure:
         print(f"demo: FAILED: {failure}", file=sys.stderr)
+    if interrupted is not None:
+        return interrupted
     ok = metrics["completed"] and metrics["collisions"] == 0 and not left and not failure
     return 0 if ok else 1

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -241,6 +242,7 @@ class WorldNode:
                 if now >= next_health:
                     health_pub.put(self._health(Health, bus, result))
                     next_health = now + 1.0
+                    self._save(False, final=False)  # a SIGKILL loses at most the last second
                 if result is not None:
                     break
                 sd.tick()  # systemd's watchdog: this loop is alive
@@ -252,7 +254,7 @@ class WorldNode:
                     truth_pub.put(self._truth_message(time.time_ns(), done=True))
                     time.sleep(truth_period)
                 health_pub.put(self._health(Health, bus, result))
-        self._save(result == EXIT_DONE)
+        self._save(result == EXIT_DONE, final=True)
         outcome = {EXIT_DONE: "goal reached", EXIT_TIMEOUT: "timeout", None: "stopped"}[result]
         print(f"sim finished: {outcome} at t = {self.model.t:.1f} s", flush=True)
         return EXIT_DONE if result is None else result
@@ -276,13 +278,26 @@ class WorldNode:
             },
         )
 
-    def _save(self, completed: bool) -> None:
+    def _save(self, completed: bool, *, final: bool) -> None:
+        """Write the recording so far; ``final`` False: a snapshot during the run
+        (``partial`` True). Written to a temporary file and renamed over the
+        previous one, so the file on disk is always a whole, readable npz."""
         if self.record_path is None:
             return
+        path = self.record_path if self.record_path.suffix == ".npz" else self.record_path.with_name(
+            self.record_path.name + ".npz")  # as numpy names it
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as f:
+            self._write_npz(f, completed, partial=not final)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def _write_npz(self, f, completed: bool, *, partial: bool) -> None:
         n = self.model.n_people
-        self.record_path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(
-            self.record_path,
+            f,
             t=np.asarray(self._rec_t, dtype=float),
             robot=np.asarray(self._rec_robot, dtype=float).reshape(-1, 3),
             u=np.asarray(self._rec_u, dtype=float).reshape(-1, 4),
@@ -291,6 +306,7 @@ class WorldNode:
             robot_width=float(self.robot_size[1]),
             human_radius=float(self.site.robot.human_radius_m),
             completed=bool(completed),
+            partial=bool(partial),
             scenario=self.scenario.name,
             seed=int(self.scenario.seed),
         )
