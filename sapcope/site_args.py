@@ -36,8 +36,8 @@ from schemas.errors import ConfigError
 SET_PREFIX = "SAPCOPE_SET_"
 
 
-def add_site_arguments(parser: argparse.ArgumentParser) -> None:
-    site = os.environ.get("SAPCOPE_SITE") or None
+def add_site_arguments(parser: argparse.ArgumentParser, environ: Mapping[str, str] | None = None) -> None:
+    site = (os.environ if environ is None else environ).get("SAPCOPE_SITE") or None
     parser.add_argument("--site", required=site is None, default=site, metavar="FILE",
                         help="site TOML file (see deploy/site.toml); default $SAPCOPE_SITE")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",

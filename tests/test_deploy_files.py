@@ -11,7 +11,6 @@ exists.
 from __future__ import annotations
 
 import re
-import shlex
 import shutil
 import subprocess
 import sys
@@ -19,6 +18,8 @@ from functools import lru_cache
 from pathlib import Path
 
 import pytest
+
+from tests.systemd_rules import expand_exec, parse_environment_file
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -51,17 +52,10 @@ def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
 
 
 def parse_env(path: Path) -> dict[str, str]:
-    """EnvironmentFile -> dict, with systemd's quote handling (single quotes literal)."""
-    env = {}
-    for raw in path.read_text().splitlines():
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        key, value = line.split("=", 1)
+    """EnvironmentFile -> dict, by systemd.exec(5)'s rules (tests/systemd_rules.py)."""
+    env = parse_environment_file(path.read_text())
+    for key in env:
         assert re.fullmatch(r"[A-Z_][A-Z0-9_]*", key), f"{path.name}: bad variable name {key!r}"
-        words = shlex.split(value)  # removes the outer quotes; single-quoted content stays literal
-        assert len(words) == 1, f"{path.name}: quote {key}'s value (it contains spaces)"
-        env[key] = words[0]
     return env
 
 
@@ -141,18 +135,15 @@ def test_unit_command_lines_are_valid_with_their_env_files(unit):
         env_path = DEPLOY / "env" / (env_name.replace("%i", instance) if instance else env_name)
         assert env_path.exists(), f"{unit.name}: no example environment file {env_path.name}"
         env = parse_env(env_path)
-        argv = []
-        for word in shlex.split(exec_start.replace("%i", instance or "")):
-            # systemd: "${VAR}" is one word, "$VAR" is split at whitespace (no quote processing)
-            if m := re.fullmatch(r"\$\{(\w+)\}", word):
-                argv.append(env[m.group(1)])
-            elif m := re.fullmatch(r"\$(\w+)", word):
-                argv.extend(env[m.group(1)].split())
-            else:
-                argv.append(word)
+        # systemd.service(5): "${VAR}" is one word; "$VAR" is split at whitespace, quotes
+        # respected and then removed (tests/systemd_rules.py); sapcope reads SAPCOPE_* itself
+        name = unit.name.replace("@.service", f"@{instance}.service") if instance else unit.name
+        argv = expand_exec(exec_start, env, unit_name=name, instance=instance)
         assert argv[0].endswith("/sapcope")
         args = [a.replace("/etc/sapcope/site.toml", str(DEPLOY / "site.toml")) for a in argv[1:]]
-        check_command_line(args, f"{unit.name} with {env_path.name}")
+        overrides = [f"{k[len('SAPCOPE_SET_'):].lower().replace('__', '.')}={v}" for k, v in sorted(env.items())
+                     if k.startswith("SAPCOPE_SET_")]
+        check_command_line([*args, *(w for o in overrides for w in ("--set", o))], f"{unit.name} with {env_path.name}")
 
 
 def test_env_files_point_at_shipped_zenoh_configs():

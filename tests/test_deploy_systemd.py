@@ -176,6 +176,7 @@ class Site:
             if not (etc / "tls" / pem.name).exists():
                 shutil.copy(pem, etc / "tls" / pem.name)
         self.board = None
+        self.seeded: dict[Path, set[str]] = {}  # NUMBA_CACHE_DIR -> the kernels install put there
 
     def host_path(self, value: str) -> str:
         """A value of the unit's environment with the hosts' paths and addresses mapped here."""
@@ -205,11 +206,13 @@ class Site:
                     pass
 
 
-def seed_numba_cache(cache_dir: Path) -> None:
+def seed_numba_cache(cache_dir: Path) -> set[str]:
     """Fill a NUMBA_CACHE_DIR with the kernels this checkout compiled in-tree
     (`sapcope.warmup`), where numba's user-provided locator looks for them
     (``<dir>/<parent>_<sha1(source dir)>/``): what the install step does by
-    running the warm-up with NUMBA_CACHE_DIR set, without compiling again."""
+    running the warm-up with NUMBA_CACHE_DIR set, without compiling again.
+    Returns the cache files, relative to ``cache_dir``."""
+    seeded = set()
     for pycache in ROOT.rglob("__pycache__"):
         files = [f for f in pycache.iterdir() if f.suffix in (".nbi", ".nbc")]
         if not files or ".venv" in pycache.parts:
@@ -219,6 +222,8 @@ def seed_numba_cache(cache_dir: Path) -> None:
         sub.mkdir(parents=True, exist_ok=True)
         for f in files:
             shutil.copy2(f, sub / f.name)
+            seeded.add(f"{sub.name}/{f.name}")
+    return seeded
 
 
 class Notifications:
@@ -277,7 +282,7 @@ def systemd_command(site: Site, unit: str, instance: str | None, *, read_only: b
     cache = env.get("NUMBA_CACHE_DIR")
     if cache:
         Path(cache).mkdir(parents=True, exist_ok=True)
-        seed_numba_cache(Path(cache))
+        site.seeded[Path(cache)] = seed_numba_cache(Path(cache))
     for d in writable:
         Path(d).mkdir(parents=True, exist_ok=True)
     watchdog_s = float(service["WatchdogSec"][0]) if "WatchdogSec" in service else 0.0
@@ -356,6 +361,9 @@ def run_every_unit(tmp_path: Path, *, read_only: bool) -> dict[str, str]:
                 notify.poll()
                 time.sleep(0.1)
             assert not watchdog_s or notify.watchdog_pings() > pings, f"{name} stopped feeding its watchdog"
+        for cache, seeded in site.seeded.items():  # the install's kernels were enough: nothing compiled at start
+            now = {str(f.relative_to(cache)) for f in cache.rglob("*") if f.suffix in (".nbi", ".nbc")}
+            assert now == seeded, f"kernels compiled at start into {cache}: {sorted(now - seeded)}"
     finally:
         codes = {}
         for name, proc, notify, _, log in reversed(started):
