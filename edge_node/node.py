@@ -106,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     cam_status = {c.id: "starting" for c in node.cameras}
     t_end = None if args.duration is None else time.monotonic() + args.duration
 
+    # the sensors and detectors open before the bus: a camera without a source or a
+    # missing model is said at once (exit 2 or 5), not after the router appeared
+    real_input = None if sim_mode else _real_input(site, node, cam_status)
+
     from sapcope.sd_notify import notifier
 
     sd = notifier()
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             truth_sub = bus.subscriber(keys.truth(site.site), WorldTruth)
             get = _sim_input(sensors, truth_sub, cam_status)
         else:
-            get = _real_input(site, node, cam_status)
+            get = real_input
         log.info("edge %s up (%s mode, %.1f Hz, cameras %s)", node.id, "sim" if sim_mode else "real",
                  node.camera_rate_hz, [c.id for c in node.cameras])
         sd.ready(f"edge {node.id} up")

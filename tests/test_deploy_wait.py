@@ -67,10 +67,19 @@ def test_process_exit_codes_are_distinct_and_one_line(tmp_path):
     bad_zenoh = run("bridge", "--site", str(SITE), "--set", f"zenoh.config_file={tmp_path / 'missing.json5'}")
     no_board = run("bridge", "--site", str(SITE), "--set", "bridge.driver=serial",
                    "--set", f"bridge.serial_port={tmp_path / 'ttyNONE'}")
-    codes = {"config": bad_key.returncode, "bus": bad_zenoh.returncode, "device": no_board.returncode}
+    real = ["--set", "perception.detector.backend=torchscript", "--set",
+            f"perception.detector.model_path={tmp_path / 'missing.pt'}"]
+    no_source = run("edge", "--site", str(SITE), "--node", "isn1", *real)
+    with_sources = tmp_path / "site.toml"  # every camera gets a (missing) video file as its source
+    with_sources.write_text(SITE.read_text().replace("[[nodes.cameras]]\n",
+                                                     f'[[nodes.cameras]]\nsource = "{tmp_path / "none.mp4"}"\n'))
+    no_model = run("edge", "--site", str(with_sources), "--node", "isn1", *real)
+    codes = {"config": bad_key.returncode, "bus": bad_zenoh.returncode, "device": no_board.returncode,
+             "camera without source": no_source.returncode, "missing model": no_model.returncode}
     print(codes)
-    assert codes == {"config": 2, "bus": 3, "device": 4}
-    for out in (bad_zenoh, no_board):
+    assert codes == {"config": 2, "bus": 3, "device": 4, "camera without source": 2, "missing model": 5}
+    assert "needs nodes.cameras.source" in no_source.stderr and "missing.pt does not exist" in no_model.stderr
+    for out in (bad_zenoh, no_board, no_source, no_model):
         assert "Traceback" not in out.stderr
         assert out.stderr.strip().count("\n") == 0, out.stderr
 
