@@ -24,6 +24,10 @@ evict a valid message, which a ring of raw samples would. A payload that fails
 is counted by reason in ``rejected`` and logged (first of each reason at once,
 then at most one summary per ``log_every_s``); the subscriber keeps running.
 
+Start order: a client opened before its router waits for it (bounded
+backoff, one log line per interval, ``stop`` ends the wait: see
+:func:`open_session`) and rejoins a restarted router within about a second.
+
 Zenoh sessions must not cross a fork: open the Bus in the process that uses
 it (start workers with ``spawn`` or as programs). A bus used in a forked
 child raises instead of silently delivering nothing.
@@ -77,9 +81,9 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     if cfg.mode != "router":
-        # Keep retrying the router instead of failing at start: a process
-        # started before its router (or across a router restart) recovers
-        # without operator action.
+        # Fail an open at once when no router answers (zenoh 1.10 refuses to
+        # open a client session without one whatever these say); open_session
+        # below does the waiting, interruptibly.
         conf.insert_json5("connect/exit_on_failure", json.dumps({"client": False, "peer": False}))
         conf.insert_json5("connect/timeout_ms", json.dumps({"client": 0, "peer": 0}))
         # Once connected, a lost router is retried every 0.1 s growing to
