@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from sapcope.launcher import free_port
-from schemas.bus import RETRY_MAX_S, Bus, open_session
+from schemas.bus import RETRY_MAX_S, WAIT_LOG_EVERY_S, Bus, open_session
 from schemas.config.zenoh import ZenohConfig
 from schemas.errors import BusError, BusStopped
 
@@ -128,6 +128,9 @@ def test_processes_started_before_their_router_connect_and_the_demo_completes(tm
               f"{t_listening - t_router:.2f} s; clients alive (s after the router's start) {after_start}, "
               f"(s after it listened) {after_listen}")
         assert set(after_start) == names
+        for name in clients:  # the wait is logged once per interval, not once per attempt
+            lines = launcher.procs[name].log_text().count("no zenoh router at")
+            assert 1 <= lines <= 2 + (t_listening - t_start) / WAIT_LOG_EVERY_S, (name, lines)
         # the observer's own session and token delivery are inside these figures
         assert max(after_listen.values()) <= 2.0, after_listen
 
