@@ -47,10 +47,11 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
-    from sapcope.warmup import warm_central
+    from sapcope.warmup import freeze_startup_objects, warm_central
 
     stop = stop or threading.Event()
     warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+    freeze_startup_objects()
     loop = PerceptionLoop(site, mode)
     central = site.central
     robot_id = central.robot_id

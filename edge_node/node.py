@@ -81,7 +81,7 @@ def _stamp_s(ns: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     from sapcope.signals import stop_event
-    from sapcope.warmup import warm_edge
+    from sapcope.warmup import freeze_startup_objects, warm_edge
     from sapcope.site_args import add_site_arguments, site_from_args
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_event()
     pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway), (site.robot.length_m, site.robot.width_m))
     warm_edge()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+    freeze_startup_objects()
     sim_mode = site.perception.detector.backend == "sim"
     seed = args.seed if args.seed is not None else sum(map(ord, node.id))
     period = 1.0 / node.camera_rate_hz

@@ -15,6 +15,7 @@ Docker images run it at build time.
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 
@@ -33,6 +34,17 @@ def warm_central() -> None:
 
     measure(2)
     measure_mpc(6, 3)
+
+
+def freeze_startup_objects() -> None:
+    """Move everything alive after the warm-up (modules, numba dispatchers and
+    their LLVM state) out of the garbage collector's reach: the collector no
+    longer walks them in the live loop, and the process exits in a fraction of
+    a second instead of spending seconds collecting them at shutdown (the
+    central layer: 1.6 s -> 0.4 s from SIGTERM to exit, measured under load).
+    For the long-running processes only, once, after their warm-up."""
+    gc.collect()
+    gc.freeze()
 
 
 def main() -> int:
