@@ -150,7 +150,8 @@ def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what:
                             what, where, attempts, now - t0, RETRY_MAX_S)
                 notifier().status(f"waiting for the zenoh router at {where}")
                 next_log = now + WAIT_LOG_EVERY_S
-            notifier().ready()  # started: waiting for the router is this service's normal state
+            if attempts == 1:
+                notifier().ready()  # started: waiting for the router is a normal state of the service
             notifier().tick()
             if stop is None:
                 time.sleep(delay)
