@@ -402,3 +402,33 @@ def test_unit_exposure_at_most_3(unit, tmp_path):
     exposure = float(line.split(":")[1].split()[0])
     print(f"{unit}: exposure {exposure}")
     assert exposure <= 3.0, out.stdout
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed (make-certs.sh)")
+def test_a_unit_without_its_router_is_started_waiting_and_fed(tmp_path):
+    """Type=notify while no router answers: READY with a "waiting" STATUS, the
+    watchdog fed from the wait (systemd would otherwise kill it at WatchdogSec=),
+    and SIGTERM ends the wait with exit 0."""
+    site = Site(tmp_path / "host")
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    proc, notify, watchdog_s, log = start(site, "sapcope-bridge.service", None, read_only=False, logs=logs)
+    try:
+        deadline = time.monotonic() + 60 + watchdog_s
+        while time.monotonic() < deadline and not (notify.watchdog_pings() >= 1 and any(
+                f.get("READY") == "1" for _, f in notify.messages)):
+            assert proc.poll() is None, (logs / "sapcope-bridge.service.log").read_text()
+            notify.poll()
+            time.sleep(0.2)
+        statuses = [f["STATUS"] for _, f in notify.messages if "STATUS" in f]
+        print(f"while waiting: {len(notify.messages)} notifications, statuses {statuses}")
+        assert any(f.get("READY") == "1" for _, f in notify.messages)
+        assert statuses and statuses[0].startswith("waiting for the zenoh router at tls/localhost:")
+        assert notify.watchdog_pings() >= 1
+        assert notify.up_status() is None  # never "up": there is no router
+    finally:
+        code = stop(proc)
+        notify.close()
+        log.close()
+        site.close()
+    assert code == 0, (logs / "sapcope-bridge.service.log").read_text()
