@@ -16,9 +16,10 @@ make-certs.sh; the router's address becomes a loopback port; the bed's serial
 port a simulated actuator board on a pty. With ``read_only`` the processes run
 in a private mount namespace (``unshare -m``) where the source tree (with its
 in-tree numba cache), the venv, $HOME, /etc/sapcope and every path of the
-unit that ``ProtectSystem=strict`` leaves read-only are read-only bind mounts;
-only what the unit makes writable (``CacheDirectory=`` and friends,
-``ReadWritePaths=``) stays writable.
+unit that ``ProtectSystem=strict`` leaves read-only are read-only bind mounts,
+and then the whole root file system is remounted read-only: only what the unit
+makes writable (``CacheDirectory=`` and friends, ``ReadWritePaths=``) stays
+writable (stricter than systemd, which would add a private writable /tmp).
 """
 
 from __future__ import annotations
@@ -303,9 +304,13 @@ def systemd_command(site: Site, unit: str, instance: str | None, *, read_only: b
                 while not top.exists():
                     top = top.parent
                 protected.append(str(top))
-        mounts = "; ".join(f"mount --bind {shlex.quote(p)} {shlex.quote(p)} && mount -o remount,bind,ro {shlex.quote(p)}"
-                           for p in dict.fromkeys(protected))
-        argv = ["unshare", "-m", "--", "sh", "-c", f"set -e; {mounts}; exec \"$@\"", "sh", *argv]
+        q = shlex.quote
+        mounts = [f"mount --bind {q(p)} {q(p)} && mount -o remount,bind,ro {q(p)}" for p in dict.fromkeys(protected)]
+        # ProtectSystem=strict: then the whole root file system read-only, but for
+        # what the unit makes writable (bound onto itself first, so it keeps rw)
+        mounts += [f"mount --bind {q(w)} {q(w)}" for w in writable]
+        mounts.append("mount -o remount,bind,ro /")
+        argv = ["unshare", "-m", "--", "sh", "-c", f"set -e; {'; '.join(mounts)}; exec \"$@\"", "sh", *argv]
     return argv, process_env, watchdog_s
 
 
