@@ -10,10 +10,18 @@ is left behind), and writes a run folder:
 
     DIR/metrics.json     completed, collisions, clearance_min_m, time_s, distance_m,
                          latency_ms_p50/p99 (capture -> command at the bridge),
-                         rejected messages per process, and the other planning metrics
+                         rejected messages per process, and the other planning metrics;
+                         safety: the bridge's separation-monitor interventions by reason
+                         and the time the bed crept for lack of coverage (from the last
+                         Health reports, so up to 1 s short)
     DIR/trajectory.png   the bed's path and the people's, over the hallway
     DIR/logs/<process>.log
     DIR/bus.mcap         with --record: every bus message and the Foxglove channels (`sapcope record`)
+
+``--kill edge-isn1@10`` injects a fault: that process is SIGKILLed at 10 s of
+world time and the run goes on without it (metrics.json records it under
+``killed``; with an edge node lost, ``coverage_creep_s`` says how long the bed
+crept because its path ran through space no live node saw).
 
 Exit status 0 when the scenario completed with no collision, 1 otherwise.
 """
@@ -101,12 +109,30 @@ def _metrics(rec: Recording, site: SiteConfig, launcher_codes: dict, wall_s: flo
         "exit_codes": launcher_codes,
         "wall_time_s": wall_s,
     }
+    metrics.update(_safety_metrics(rec, site))
     if run:
         extra = run.as_dict()
         for k in ("success", "collisions", "clearance_m", "distance_m", "time_s"):
             extra.pop(k)
         metrics["planning"] = extra
     return metrics
+
+
+def _safety_metrics(rec: Recording, site: SiteConfig) -> dict:
+    """The bridge's separation-monitor interventions (control cycles in which it lowered the
+    speed, by reason) and how long the central layer capped the bed to creep speed because
+    its path ran through space no live edge node saw, from the last Health reports."""
+    bridge = rec.health.get(f"bridge/{site.bridge.robot_id}")
+    central = rec.health.get("central/cl")
+    interventions = {k[len("separation_"):]: int(v) for k, v in (bridge.counters if bridge else {}).items()
+                     if k.startswith("separation_")}
+    creep_ms = central.counters.get("coverage_creep_ms") if central else None
+    return {
+        "separation_interventions": interventions if bridge else None,
+        "separation_intervention_cycles": sum(interventions.values()) if bridge else None,
+        "coverage_creep_s": creep_ms / 1000.0 if creep_ms is not None else None,
+        "coverage_creep_plans": central.counters.get("coverage_creep_plans") if central else None,
+    }
 
 
 def _exists(pid: int) -> bool:
@@ -134,7 +160,16 @@ def main(argv: list[str]) -> int:
                         help="also run `sapcope record`: every bus message into DIR/bus.mcap (MCAP, for Foxglove/replay)")
     parser.add_argument("--seed", type=int, default=None,
                         help="scenario seed (shorthand for --set sim.seed=N; default: the site's [sim] seed)")
+    parser.add_argument("--kill", action="append", default=[], metavar="PROCESS@SECONDS",
+                        help="fault injection: SIGKILL a process (edge-<node>, central, bridge) at this world time")
     args = parser.parse_args(argv)
+    kills: dict[str, float] = {}
+    for item in args.kill:
+        name, _, when = item.rpartition("@")
+        try:
+            kills[name] = float(when)
+        except ValueError:
+            parser.error(f"--kill {item!r}: expected PROCESS@SECONDS, e.g. edge-isn1@10")
     if args.seed is not None:
         args.overrides.append(f"sim.seed={args.seed}")
     if args.delay_ms < 0 or args.jitter_ms < 0 or args.timeout <= 0:
@@ -157,6 +192,11 @@ def main(argv: list[str]) -> int:
                          jitter_ms=args.jitter_ms, overrides=args.overrides,
                          record=(out / "bus.mcap").resolve() if args.record else None)
     rec = system.rec
+    bad = sorted(set(kills) - (set(system.specs) - {"router", "sim"}))
+    if bad:
+        parser.error(f"--kill: unknown process {', '.join(bad)}; choose from "
+                     f"{', '.join(sorted(set(system.specs) - {'router', 'sim'}))}")
+    killed: dict[str, float] = {}
     with system:
         try:
             print(f"demo: starting {len(system.specs)} processes (router {system.router_endpoint}) ...", flush=True)
@@ -172,6 +212,11 @@ def main(argv: list[str]) -> int:
                     mode = rec.states[-1][1].mode if rec.states else "?"
                     print(f"demo: t={system.world_time():6.1f}s bed ({x:5.2f}, {y:5.2f}, {math.degrees(psi):6.1f} deg) "
                           f"mode {mode:<8} people {len(rec.people[-1])}", flush=True)
+                for name, when in kills.items():
+                    if name not in killed and rec.t and system.world_time() >= when:
+                        system.kill(name)
+                        killed[name] = system.world_time()
+                        print(f"demo: killed {name} at t={killed[name]:.1f}s", flush=True)
                 if system.world_time() > args.timeout:
                     failure = f"timeout after {args.timeout:.0f} s of world time"
                     break
@@ -192,6 +237,7 @@ def main(argv: list[str]) -> int:
     metrics["delay_ms"], metrics["jitter_ms"] = args.delay_ms, args.jitter_ms
     metrics["failure"] = failure
     metrics["interrupted"] = interrupted is not None
+    metrics["killed"] = killed
     metrics["recording"] = str(out / "bus.mcap") if args.record else None
     metrics["processes_left_behind"] = left
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")

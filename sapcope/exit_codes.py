@@ -6,10 +6,10 @@ ones a restart can not fix: ``RestartPreventExitStatus=2 3 5``).
 | --- | --- | --- |
 | 0 | finished, or stopped by SIGTERM/SIGINT | |
 | 1 | unexpected error (a bug: the traceback is printed) | any other exception |
-| 2 | invalid configuration or command line (fix the config) | ConfigError, argparse |
+| 2 | invalid configuration or command line, a file the config names is missing or unreadable (model, replay, calibration) | ConfigError, argparse |
 | 3 | the Zenoh session can not be opened (zenoh config, TLS material) | BusError |
 | 4 | a device is unreachable (actuator board, camera) | DriverError, DeviceError |
-| 5 | a file or package the config needs is missing (model, replay file, torch) | MissingResource |
+| 5 | an optional package a command needs is not installed (the viz extra) | MissingResource |
 
 Every code but 1 comes with one line on stderr, ``sapcope <command>: <what>``.
 """
@@ -31,7 +31,7 @@ class DeviceError(OSError):
 
 
 class MissingResource(FileNotFoundError):
-    """A model, replay file or optional package the config needs is not installed."""
+    """An optional package a command needs is not installed."""
 
 
 def exit_code(exc: BaseException) -> int | None:

@@ -77,7 +77,8 @@ def test_process_exit_codes_are_distinct_and_one_line(tmp_path):
     codes = {"config": bad_key.returncode, "bus": bad_zenoh.returncode, "device": no_board.returncode,
              "camera without source": no_source.returncode, "missing model": no_model.returncode}
     print(codes)
-    assert codes == {"config": 2, "bus": 3, "device": 4, "camera without source": 2, "missing model": 5}
+    # a missing model names perception.detector: a config error (edge_node/node.py, issue 16)
+    assert codes == {"config": 2, "bus": 3, "device": 4, "camera without source": 2, "missing model": 2}
     assert "needs nodes.cameras.source" in no_source.stderr and "missing.pt does not exist" in no_model.stderr
     for out in (bad_zenoh, no_board, no_source, no_model):
         assert "Traceback" not in out.stderr
