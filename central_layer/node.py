@@ -39,7 +39,8 @@ NS = 1_000_000_000
 def _planner(site):
     from central_layer.planning.planner import Planner
 
-    p = Planner(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, method=site.central.planner_method)
+    p = Planner(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, method=site.central.planner_method,
+                safety=site.safety)
     p.set_route(np.asarray(site.central.route, dtype=float))
     return p
 
@@ -124,11 +125,12 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                     seeing = loop.oldest_capture(now / NS) is not None
                     if fresh and last_ts is not None and seeing:
                         loop.tick(now / NS)  # apply the frames that just arrived
-                        humans = loop.humans(loop.cl.tracks_at(now / NS))  # extrapolated to the plan time
+                        ts_now = loop.cl.tracks_at(now / NS)  # extrapolated to the plan time
+                        humans = loop.humans(ts_now)
                         oldest = loop.oldest_capture(now / NS)
                         u = np.asarray(state.commanded, float)
                         pose = robot_pose_at(state, now, site.robot)
-                        res = planner.step(now / NS, pose, u, humans)
+                        res = planner.step(now / NS, pose, u, humans, person_position_std(ts_now))
                         u0 = np.asarray(res.u0, float)
                         if guard is not None:  # coverage is part of safety: creep where no live node sees the path
                             verdict = guard.check(pose, res.x_pred, max(np.abs(u0[:2]).max(), np.abs(u[:2]).max()),
@@ -168,6 +170,14 @@ def _coverage_guard(site):
     if not cfg.enabled:
         return None
     return CoverageGuard(CoverageMap.from_site(site), cfg, site.robot.length_m, site.robot.width_m)
+
+
+def person_position_std(ts) -> np.ndarray:
+    """Position standard deviation [m] of the planner's people (confirmed PERSON tracks, the rows of
+    ``PerceptionLoop.humans``): sqrt of the larger of the track's x and y variances. ``(H,)``."""
+    m = ts.confirmed & (ts.track_class == 0)
+    cov = np.asarray(ts.cov, float)[m]
+    return np.sqrt(np.maximum(np.maximum(cov[:, 0, 0], cov[:, 1, 1]), 0.0)) if len(cov) else np.zeros(0)
 
 
 def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:
