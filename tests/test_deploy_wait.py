@@ -5,7 +5,7 @@ processes and a real router on loopback:
   when told to stop, and names a config zenoh rejects in one line;
 - every process of the demo started 10 s before the router connects within
   2 s of the router's start, rejoins a restarted router, and the demo then
-  completes without a collision; the router exits within its grace period;
+  completes (no moving contact); the router exits within its grace period;
 - `sapcope demo` stopped by SIGTERM still writes metrics.json (interrupted);
 - `sapcope sim --record` leaves a readable recording when SIGKILLed.
 """
