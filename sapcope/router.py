@@ -32,6 +32,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default $SAPCOPE_ROUTER_LISTEN)")
     parser.add_argument("--config", help="zenoh JSON5 router config (TLS, access control) applied first (default $SAPCOPE_ROUTER_CONFIG)")
+    parser.add_argument("--shared-memory", action="store_true",
+                        help="enable zenoh shared memory (off by default: ~20 MB kept per publishing session)")
     args = parser.parse_args(argv)
     listen = list(args.listen) or [e.strip() for e in os.environ.get("SAPCOPE_ROUTER_LISTEN", "").split(",") if e.strip()]
     args.config = args.config or os.environ.get("SAPCOPE_ROUTER_CONFIG") or None
@@ -40,7 +42,8 @@ def main(argv: list[str]) -> int:
     if not listen:
         parser.error("give --listen ENDPOINT or --site FILE (or set SAPCOPE_ROUTER_LISTEN)")
     try:
-        cfg = ZenohConfig(mode="router", listen=tuple(listen), connect=(), config_file=args.config)
+        cfg = ZenohConfig(mode="router", listen=tuple(listen), connect=(), config_file=args.config,
+                          shared_memory=args.shared_memory)
     except ValidationError as exc:  # a malformed endpoint
         raise ConfigError(f"router: {exc.errors(include_url=False)[0]['msg']}") from None
     stop = stop_event()

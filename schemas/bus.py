@@ -80,6 +80,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     if cfg.mode != "router":
         # Fail an open at once when no router answers (zenoh 1.10 refuses to
         # open a client session without one whatever these say); open_session
