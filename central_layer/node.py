@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 
@@ -51,10 +52,11 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
-    from sapcope.warmup import warm_central
+    from sapcope.warmup import freeze_startup_objects, warm_central
 
     stop = stop or threading.Event()
     warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+    freeze_startup_objects()
     loop = PerceptionLoop(site, mode)
     central = site.central
     robot_id = central.robot_id
@@ -71,7 +73,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     cov_counters = {"coverage_creep_plans": 0, "coverage_creep_ms": 0}
     cov_detail = {"coverage_path": "covered" if guard else "off"}
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
-    with Bus(site.zenoh, site=site.site, process="central", source="cl") as bus:
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
+    with Bus(site.zenoh, site=site.site, process="central", source="cl", stop=stop) as bus:
         det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
         state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState)
         tracks_pub = bus.publisher(keys.tracks(site.site), Tracks)
@@ -86,6 +91,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
         errors = 0
         log.info("central layer up: mode %s, tracks %.0f Hz, planner %s", loop.mode, central.publish_rate_hz,
                  "on" if planner else "off")
+        sd.ready("central layer up")
         while not stop.is_set():
             now = time.time_ns()
             if t_end is not None and now >= t_end:
@@ -150,6 +156,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                 errors += 1
                 loop.counters["tick_errors"] = errors
                 log.exception("central loop iteration failed (%d so far)", errors)
+            sd.tick()  # systemd's watchdog: this loop is alive
             wait_ns = next_pub - time.time_ns()
             stop.wait(min(max(wait_ns / NS, 0.0), 0.005))  # at most 5 ms: frames are acted on promptly
     return 0
@@ -199,6 +206,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         site = site_from_args(a)
     except (ValueError, OSError) as exc:
-        print(f"sapcope central: {exc}")
+        print(f"sapcope central: {exc}", file=sys.stderr)
         return 2
     return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -208,7 +209,10 @@ class WorldNode:
 
         cfg = self.site.sim
         site = self.site.site
-        with Bus(self.site.zenoh, site=site, process="sim", source="world") as bus:
+        from sapcope.sd_notify import notifier
+
+        sd = notifier()
+        with Bus(self.site.zenoh, site=site, process="sim", source="world", stop=self.stop_event) as bus:
             truth_pub = bus.publisher(keys.truth(site), WorldTruth)
             health_pub = bus.publisher(keys.health(site, "sim", "world"), Health)
             state_sub = bus.subscriber(keys.robot_state(site, self.robot_id), RobotState)
@@ -251,8 +255,10 @@ class WorldNode:
                 if now >= next_health:
                     health_pub.put(self._health(Health, bus, result))
                     next_health = now + 1.0
+                    self._save(False, final=False)  # a SIGKILL loses at most the last second
                 if result is not None:
                     break
+                sd.tick()  # systemd's watchdog: this loop is alive
                 time.sleep(max(0.0, min(dt, next_truth - time.monotonic())))
             if result is not None:  # tell everyone the scenario is over, for half a second
                 end = time.monotonic() + 0.5
@@ -261,7 +267,7 @@ class WorldNode:
                     truth_pub.put(self._truth_message(time.time_ns(), done=True))
                     time.sleep(truth_period)
                 health_pub.put(self._health(Health, bus, result))
-        self._save(result == EXIT_DONE)
+        self._save(result == EXIT_DONE, final=True)
         outcome = {EXIT_DONE: "goal reached", EXIT_TIMEOUT: "timeout", None: "stopped"}[result]
         print(f"sim finished: {outcome} at t = {self.model.t:.1f} s", flush=True)
         return EXIT_DONE if result is None else result
@@ -286,13 +292,26 @@ class WorldNode:
             },
         )
 
-    def _save(self, completed: bool) -> None:
+    def _save(self, completed: bool, *, final: bool) -> None:
+        """Write the recording so far; ``final`` False: a snapshot during the run
+        (``partial`` True). Written to a temporary file and renamed over the
+        previous one, so the file on disk is always a whole, readable npz."""
         if self.record_path is None:
             return
+        path = self.record_path if self.record_path.suffix == ".npz" else self.record_path.with_name(
+            self.record_path.name + ".npz")  # as numpy names it
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        with open(tmp, "wb") as f:
+            self._write_npz(f, completed, partial=not final)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def _write_npz(self, f, completed: bool, *, partial: bool) -> None:
         n = self.model.n_people
-        self.record_path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(
-            self.record_path,
+            f,
             t=np.asarray(self._rec_t, dtype=float),
             robot=np.asarray(self._rec_robot, dtype=float).reshape(-1, 3),
             u=np.asarray(self._rec_u, dtype=float).reshape(-1, 4),
@@ -301,6 +320,7 @@ class WorldNode:
             robot_width=float(self.robot_size[1]),
             human_radius=float(self.site.robot.human_radius_m),
             completed=bool(completed),
+            partial=bool(partial),
             scenario=self.scenario.name,
             seed=int(self.scenario.seed),
         )
