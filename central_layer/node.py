@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 
@@ -53,7 +54,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
-    from sapcope.warmup import warm_central
+    from sapcope.warmup import freeze_startup_objects, warm_central
 
     stop = stop or threading.Event()
     signer = None
@@ -62,6 +63,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
 
         signer = Signer.from_file(site.central.command_key)  # KeyFileError (a ValueError): one line in main()
     warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+    freeze_startup_objects()
     loop = PerceptionLoop(site, mode)
     central = site.central
     robot_id = central.robot_id
@@ -78,7 +80,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     cov_counters = {"coverage_creep_plans": 0, "coverage_creep_ms": 0}
     cov_detail = {"coverage_path": "covered" if guard else "off"}
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
-    with Bus(site.zenoh, site=site.site, process="central", source="cl") as bus:
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
+    with Bus(site.zenoh, site=site.site, process="central", source="cl", stop=stop) as bus:
         det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections, key_check=keys.detections_match)
         state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState, key_check=keys.robot_match)
         tracks_pub = bus.publisher(keys.tracks(site.site), Tracks, signer=signer)  # the bridge's monitor checks it
@@ -93,6 +98,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
         errors = 0
         log.info("central layer up: mode %s, tracks %.0f Hz, planner %s", loop.mode, central.publish_rate_hz,
                  "on" if planner else "off")
+        sd.ready("central layer up")
         while not stop.is_set():
             now = time.time_ns()
             if t_end is not None and now >= t_end:
@@ -157,6 +163,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                 errors += 1
                 loop.counters["tick_errors"] = errors
                 log.exception("central loop iteration failed (%d so far)", errors)
+            sd.tick()  # systemd's watchdog: this loop is alive
             wait_ns = next_pub - time.time_ns()
             stop.wait(min(max(wait_ns / NS, 0.0), 0.005))  # at most 5 ms: frames are acted on promptly
     return 0
@@ -206,12 +213,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         site = site_from_args(a)
     except (ValueError, OSError) as exc:
-        print(f"sapcope central: {exc}")
+        print(f"sapcope central: {exc}", file=sys.stderr)
         return 2
     from schemas.signing import KeyFileError
 
     try:
         return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)
     except KeyFileError as exc:
-        print(f"sapcope central: central.command_key: {exc}")
+        print(f"sapcope central: central.command_key: {exc}", file=sys.stderr)
         return 2

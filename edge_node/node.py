@@ -86,7 +86,7 @@ def _stamp_s(ns: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     from sapcope.signals import stop_event
-    from sapcope.warmup import warm_edge
+    from sapcope.warmup import freeze_startup_objects, warm_edge
     from sapcope.site_args import add_site_arguments, site_from_args
     from sim.lidar import hallway_rects
 
@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         pipe = EdgePipeline(node, site.perception, hallway_rects(site.hallway),
                             (site.robot.length_m, site.robot.width_m))
         warm_edge()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+        freeze_startup_objects()
         t_end = None if args.duration is None else time.monotonic() + args.duration
         _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_status, t_end)
     finally:
@@ -126,8 +127,11 @@ def _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_sta
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import NodeDetections, WorldTruth
 
+    from sapcope.sd_notify import notifier
+
+    sd = notifier()
     last_kinds: dict[str, str] = {}
-    with Bus(site.zenoh, site=site.site, process="edge", source=node.id) as bus:
+    with Bus(site.zenoh, site=site.site, process="edge", source=node.id, stop=stop) as bus:
         pub = bus.publisher(keys.detections(site.site, node.id), NodeDetections)
         health = HealthReporter(bus, period_s=1.0)
         if sim_mode:
@@ -138,6 +142,7 @@ def _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_sta
             get = real
         log.info("edge %s up (%s mode, %.1f Hz, cameras %s)", node.id, "sim" if sim_mode else "real",
                  node.camera_rate_hz, [c.id for c in node.cameras])
+        sd.ready(f"edge {node.id} up")
         # Frames are triggered on a common time grid (multiples of the period
         # since the epoch), as PTP-synchronised camera triggers are on real
         # nodes: every node captures at the same instants, so the central layer
@@ -165,6 +170,7 @@ def _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_sta
             health.tick(status="ok" if not bad else ("failed" if len(bad) == n_cams else "degraded"),
                         counters=counters, detail=dict(cam_status), force=kinds != last_kinds)  # changes at once
             last_kinds = kinds
+            sd.tick()  # systemd's watchdog: this loop is alive
             stop.wait(period - time.time() % period)  # the next grid instant; a missed one is skipped
         health.tick(status="ok", counters=counters, detail=dict(cam_status), force=True)
 
