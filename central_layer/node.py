@@ -9,7 +9,9 @@ One Zenoh session (`schemas.bus.Bus`, process "central", source "cl"):
 - runs the planner (`central_layer.planning.planner.Planner.step`) at
   `[central] planner_rate_hz` once a fresh robot state has been received and
   publishes `PlanCommand` (header.capture_ns = capture stamp of the oldest
-  perception data the plan used);
+  perception data the plan used), signed with `central.command_key` when
+  set (Ed25519 in the Zenoh attachment, `schemas.signing`: the bridges obey
+  only what the key holder signed);
 - watches liveliness: nodes coming and going change coverage, never the
   process; where the plan's path over the braking distance runs through space
   no live node sees, the outgoing command is capped to creep speed
@@ -55,6 +57,11 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from sapcope.warmup import freeze_startup_objects, warm_central
 
     stop = stop or threading.Event()
+    signer = None
+    if site.central.command_key is not None:
+        from schemas.signing import Signer
+
+        signer = Signer.from_file(site.central.command_key)  # KeyFileError (a ValueError): one line in main()
     warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
     freeze_startup_objects()
     loop = PerceptionLoop(site, mode)
@@ -77,10 +84,10 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
 
     sd = notifier()
     with Bus(site.zenoh, site=site.site, process="central", source="cl", stop=stop) as bus:
-        det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections)
-        state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState)
-        tracks_pub = bus.publisher(keys.tracks(site.site), Tracks)
-        cmd_pub = bus.publisher(keys.command(site.site, robot_id), PlanCommand)
+        det_sub = bus.subscriber(keys.all_detections(site.site), NodeDetections, key_check=keys.detections_match)
+        state_sub = bus.subscriber(keys.robot_state(site.site, robot_id), RobotState, key_check=keys.robot_match)
+        tracks_pub = bus.publisher(keys.tracks(site.site), Tracks, signer=signer)  # the bridge's monitor checks it
+        cmd_pub = bus.publisher(keys.command(site.site, robot_id), PlanCommand, signer=signer)
         bus.watch_alive(on_change=loop.on_alive)
         health = HealthReporter(bus, period_s=1.0)
         next_pub = time.time_ns()
@@ -99,9 +106,9 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
             try:
                 for msg in det_sub.drain():
                     loop.on_detections(msg, time.time_ns() / NS)
-                latest = state_sub.latest()
-                if latest is not None and (state is None or latest.header.seq != state.header.seq):
-                    state, state_rx_ns = latest, now
+                for latest in state_sub.drain():  # each one screened: a forged state among them is not believed
+                    if loop.on_robot_state(latest, now / NS):
+                        state, state_rx_ns = latest, now
                 if now >= next_pub:
                     next_pub = max(next_pub + pub_period, now)
                     ts = loop.tick(now / NS)
@@ -151,7 +158,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
                 cov = loop.coverage(now / NS)
                 status = "ok" if all(v == "ok" for v in cov.values()) else "degraded"
                 health.tick(status=status, counters={**loop.health_counters(), **cov_counters},
-                            detail={**loop.health_detail(now / NS), **cov_detail})
+                            detail={**loop.health_detail(now / NS), **cov_detail}, rejected=dict(loop.rejected))
             except Exception:  # degrade, never die: one bad iteration is logged and counted
                 errors += 1
                 loop.counters["tick_errors"] = errors
@@ -186,7 +193,7 @@ def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:
     at most 20 ms of the kinematic model (delay compensation of the robot's
     own state, as the tracker does for the people). ``(3,)``."""
     age_s = min(max((now_ns - state.stamp_ns) / NS, 0.0), 0.5)
-    pose = np.asarray(state.pose, float)
+    pose = np.array(state.pose, dtype=float)  # a writable copy: the message arrays are read-only (numba kernels)
     steps = int(np.ceil(age_s / 0.02))
     for _ in range(steps):
         pose = kinematics.step(pose, np.asarray(state.commanded, float), robot.l_f, robot.l_r, age_s / steps)
@@ -208,4 +215,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"sapcope central: {exc}", file=sys.stderr)
         return 2
-    return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)
+    from schemas.signing import KeyFileError
+
+    try:
+        return run(site, mode=a.mode, duration_s=a.duration, stop=stop_event(), plan=not a.no_plan)
+    except KeyFileError as exc:
+        print(f"sapcope central: central.command_key: {exc}", file=sys.stderr)
+        return 2

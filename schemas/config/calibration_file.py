@@ -47,6 +47,8 @@ def resolve_site_paths(data: dict[str, Any], base: Path) -> None:
                 table[key] = str((base / p).resolve())
 
     fix(data.get("zenoh"), "config_file")
+    fix(data.get("central"), "command_key")
+    fix(data.get("bridge"), "command_public_key")
     fix((data.get("perception") or {}).get("detector") if isinstance(data.get("perception"), dict) else None,
         "model_path")
     for node in data.get("nodes", []) if isinstance(data.get("nodes"), list) else []:

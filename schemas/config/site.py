@@ -19,6 +19,7 @@ from schemas.config.base import Section
 from schemas.config.calibration_file import import_calibration_files, resolve_site_paths
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
+from schemas.config.plausibility import PlausibilityConfig
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import NodeConfig
@@ -47,6 +48,7 @@ class SiteConfig(Section):
     central: CentralConfig = CentralConfig()
     bridge: BridgeConfig = BridgeConfig()
     sim: SimConfig = SimConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
 
     @model_validator(mode="after")
     def _names(self) -> "SiteConfig":
@@ -145,7 +147,8 @@ def load_site(path: str | Path, overrides: Sequence[str | tuple[str, Any]] = ())
 
     Relative file paths in the config (``zenoh.config_file``,
     ``perception.detector.model_path``, a camera's ``source`` file and
-    ``calibration``, a LiDAR's ``replay``), also those given by an override,
+    ``calibration``, a LiDAR's ``replay``, ``central.command_key``,
+    ``bridge.command_public_key``), also those given by an override,
     are taken relative to the TOML file's folder; a camera's ``calibration``
     file (OpenCV or ROS YAML) supplies its intrinsics (`calibration_file`).
     """
