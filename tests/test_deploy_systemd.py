@@ -176,6 +176,9 @@ class Site:
         for pem in certs.rglob("*.pem"):  # flat or one directory per host: by file name
             if not (etc / "tls" / pem.name).exists():
                 shutil.copy(pem, etc / "tls" / pem.name)
+        # the command-signing pair the central and bridge env files name (/etc/sapcope/keys/)
+        subprocess.run([sys.executable, "-m", "schemas.signing", "keygen", str(etc / "keys")],
+                       check=True, capture_output=True, timeout=60)
         self.board = None
         self.seeded: dict[Path, set[str]] = {}  # NUMBA_CACHE_DIR -> the kernels install put there
 
