@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from tests import systemd_rules
 from tests.systemd_rules import expand_exec, parse_environment_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,21 +35,8 @@ def subcommands() -> set[str]:
 
 
 def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
-    """systemd unit -> {section: {key: [values]}} (keys may repeat)."""
-    sections: dict[str, dict[str, list[str]]] = {}
-    current = None
-    for raw in path.read_text().splitlines():
-        line = raw.strip()
-        if not line or line.startswith(("#", ";")):
-            continue
-        if line.startswith("[") and line.endswith("]"):
-            current = sections.setdefault(line[1:-1], {})
-            continue
-        if current is None or "=" not in line:
-            raise ValueError(f"{path.name}: not a unit line: {raw!r}")
-        key, value = (s.strip() for s in line.split("=", 1))
-        current.setdefault(key, []).append(value)
-    return sections
+    """systemd unit -> {section: {key: [values]}} (keys may repeat; tests/systemd_rules.py)."""
+    return systemd_rules.parse_unit(path.read_text())
 
 
 def parse_env(path: Path) -> dict[str, str]:
