@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from sapcope.site_args import env_overrides
 from schemas.config import SiteConfig, load_site
 from schemas.errors import ConfigError
 
@@ -97,7 +98,9 @@ def main(argv: list[str]) -> int:
     cov.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value")
     cov.add_argument("--png", default=None, metavar="PATH", help="write a map of the coverage here")
     args = parser.parse_args(argv)
-    site = load_site(args.file, args.set)  # ConfigError -> exit 2 via the CLI
+    # the same environment overrides the processes apply ($SAPCOPE_OVERRIDES, $SAPCOPE_SET_*), so
+    # checking a host's env file checks what its unit will run; ConfigError -> exit 2 via the CLI
+    site = load_site(args.file, [*env_overrides(), *args.set])
     if args.action == "coverage":
         print(coverage_report(site, args.png))
         return 0

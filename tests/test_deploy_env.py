@@ -94,3 +94,21 @@ def test_notifier_reads_systemds_variables(notify_socket):
     assert not off.enabled and not off.ready() and not off.tick()
     gone = Notifier("/nonexistent/notify.sock")
     assert not gone.ready()  # said once in the log, never raised
+
+
+def test_config_check_applies_the_environment_the_units_run_with():
+    """`sapcope config check` on a host checks what its unit will run: the env file's overrides too."""
+    import subprocess
+    import sys
+
+    from tests.test_deploy_files import ROOT
+
+    def check(extra: dict[str, str]) -> subprocess.CompletedProcess:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SAPCOPE_")} | extra
+        return subprocess.run([sys.executable, "-m", "sapcope.cli", "config", "check", SITE, "--no-files"],
+                              capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
+
+    bad = check({"SAPCOPE_SET_MPC__N_P": "abc"})
+    assert bad.returncode == 2 and "mpc.n_p" in bad.stderr, bad.stderr
+    good = check({"SAPCOPE_SET_BRIDGE__ROBOT_ID": "bed7"})
+    assert good.returncode == 0 and "bed7" in good.stdout, good.stdout + good.stderr
