@@ -164,7 +164,7 @@ class Recorder:
         from schemas.bus import Bus, HealthReporter
 
         t_end = None if duration_s is None else time.monotonic() + duration_s
-        with Bus(self.site.zenoh, site=self.site.site, process="recorder", source=self.source) as bus:
+        with Bus(self.site.zenoh, site=self.site.site, process="recorder", source=self.source, stop=stop) as bus:
             subs = [bus.session.declare_subscriber(k, self._on_sample) for k in self.key_exprs]
             health = HealthReporter(bus, period_s=1.0)
             log.info("recording %s into %s", ", ".join(self.key_exprs), self.writer.path)

@@ -75,7 +75,7 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
     stop = stop or threading.Event()
     own = bus is None
     if own:
-        bus = Bus(site.zenoh, site=site.site, process="replay", source="mcap").open()
+        bus = Bus(site.zenoh, site=site.site, process="replay", source="mcap", stop=stop).open()
     publishers: dict[str, object] = {}
     counts = {"published": 0, "skipped": 0, "commands_withheld": 0, "loops": 0, "late_ms_max": 0}
     try:

@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         with lock:
             health[f"{h.process}/{h.header.source}"] = (time.time_ns(), h)
 
-    with Bus(site.zenoh, site=site.site, process="status", source="tty", alive_token=False) as bus:
+    with Bus(site.zenoh, site=site.site, process="status", source="tty", alive_token=False, stop=stop) as bus:
         watcher = bus.watch_alive()
         bus.subscriber(keys.all_health(site.site), Health, callback=on_health)
         bus.session.declare_subscriber(f"{keys.ROOT}/{site.site}/**", lambda s: meter.add(

@@ -58,7 +58,7 @@ def serve(site, *, host: str = "127.0.0.1", port: int = 8765, stop: threading.Ev
     t_end = None if duration_s is None else time.monotonic() + duration_s
     root = f"{keys.ROOT}/{site.site}"
     try:
-        with Bus(site.zenoh, site=site.site, process="view", source="foxglove") as bus:
+        with Bus(site.zenoh, site=site.site, process="view", source="foxglove", stop=stop) as bus:
             bus.subscriber(keys.tracks(site.site), Tracks, callback=queue)
             bus.subscriber(f"{root}/robot/*/state", RobotState, callback=queue)
             bus.subscriber(f"{root}/robot/*/cmd", PlanCommand, callback=queue)
