@@ -119,15 +119,20 @@ def _read_ros(path: Path, text: str) -> tuple[np.ndarray, np.ndarray, tuple[int,
     return K, D, size
 
 
+def read_config_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a config file; ConfigError naming ``what`` and the path if it is missing or unreadable."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read {what} {path}: {exc}") from None
+
+
 def read_calibration(path: str | Path) -> dict[str, Any]:
     """An OpenCV or ROS calibration YAML -> camera-table values (see module docstring)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"calibration file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read calibration file {path}: {exc}") from None
+    text = read_config_text(path, "calibration file")
     opencv = text.lstrip().startswith("%YAML:") or "!!opencv-matrix" in text
     K, D, size = _read_opencv(path) if opencv else _read_ros(path, text)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.all(np.isfinite(D)):

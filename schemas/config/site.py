@@ -16,7 +16,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from schemas import keys
 from schemas.config.base import Section
-from schemas.config.calibration_file import import_calibration_files, resolve_site_paths
+from schemas.config.calibration_file import import_calibration_files, read_config_text, resolve_site_paths
 from schemas.config.bridge import BridgeConfig
 from schemas.config.perception import PerceptionConfig
 from schemas.config.plausibility import PlausibilityConfig
@@ -153,12 +153,7 @@ def load_site(path: str | Path, overrides: Sequence[str | tuple[str, Any]] = ())
     file (OpenCV or ROS YAML) supplies its intrinsics (`calibration_file`).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"site config {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read site config {path}: {exc}") from None
+    text = read_config_text(path, "site config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
