@@ -59,7 +59,7 @@ from app_layer.drivers import make_driver
 from app_layer.drivers.base import Driver, DriverError, Feedback
 from app_layer.separation import SeparationCap, SeparationMonitor
 from app_layer.watchdog import BridgeController, Mode
-from central_layer.planning import kinematics
+from schemas import kinematics
 
 log = logging.getLogger("sapcope.bridge")
 
@@ -300,7 +300,7 @@ class BridgeNode:
     def run(self) -> int:
         from schemas.messages import Health, PlanCommand, RobotState, Tracks
 
-        from sapcope.sd_notify import notifier
+        from schemas.shell.sd_notify import notifier
 
         sd = notifier()
         keys, site = self._keys, self.site.site
@@ -380,7 +380,7 @@ def start_pose(site) -> np.ndarray:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sapcope.site_args import add_site_arguments
+    from schemas.shell.site_args import add_site_arguments
 
     p = argparse.ArgumentParser(
         prog="sapcope bridge",
@@ -396,8 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
-    from sapcope.site_args import site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import site_from_args
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s bridge %(levelname)s %(message)s")  # no-op under `sapcope`
@@ -420,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             driver = make_driver(bridge, site.robot)
     except DriverError as exc:
-        from sapcope.exit_codes import EXIT_DEVICE
+        from schemas.shell.exit_codes import EXIT_DEVICE
 
         print(f"sapcope bridge: {exc}", file=sys.stderr)
         return EXIT_DEVICE

@@ -59,7 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import rect_point_closest
+from schemas.geometry import rect_point_closest
 from schemas.config.separation import SeparationConfig
 
 PERSON = 0  # Tracks.PERSON

@@ -111,7 +111,7 @@ def _plot_worst(path: Path, title: str, geom, ep, robot, wps) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
-    from central_layer.planning.geometry import footprint_corners_body, to_world
+    from schemas.geometry import footprint_corners_body, to_world
     from sim.hallway import draw_hallway
 
     fig, ax = plt.subplots(figsize=(8, 7))

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from schemas.config import load_site
 from central_layer.planning.metrics import run_metrics
 from central_layer.planning.planner import METHODS, Planner
@@ -253,7 +253,7 @@ def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: Robot
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
-    from central_layer.planning.geometry import footprint_corners_body, to_world
+    from schemas.geometry import footprint_corners_body, to_world
     from sim.hallway import draw_hallway
 
     methods = list(episodes)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from central_layer.frames import NodeFrame
-from central_layer.planning import kinematics
+from schemas import kinematics
 from central_layer.planning.planner import Planner
 from central_layer.tracker import Tracker, fusion_params
 from edge_node.pipeline import EdgePipeline

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import footprint_border_points, to_world
+from schemas.geometry import footprint_border_points, to_world
 
 _MIN_STEP_M = 1e-6
 

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from central_layer.planning import kinematics
+from schemas import kinematics
 from schemas.messages import RobotState
 
 log = logging.getLogger("sapcope.central")
@@ -80,7 +80,7 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     cov_counters = {"coverage_creep_plans": 0, "coverage_creep_ms": 0}
     cov_detail = {"coverage_path": "covered" if guard else "off"}
     t_end = None if duration_s is None else time.time_ns() + int(duration_s * NS)
-    from sapcope.sd_notify import notifier
+    from schemas.shell.sd_notify import notifier
 
     sd = notifier()
     with Bus(site.zenoh, site=site.site, process="central", source="cl", stop=stop) as bus:
@@ -201,8 +201,8 @@ def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
-    from sapcope.site_args import add_site_arguments, site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import add_site_arguments, site_from_args
 
     ap = argparse.ArgumentParser(prog="sapcope central", description=__doc__.split("\n\n")[0])
     add_site_arguments(ap)

@@ -33,7 +33,7 @@ import numpy as np
 
 from central_layer.baseline import BaselineFuser
 from central_layer.frames import NodeFrame
-from central_layer.planning.geometry import HallwayGeometry
+from schemas.geometry import HallwayGeometry
 from central_layer.plausibility import DetectionScreen, RobotStateScreen
 from central_layer.tracker import Tracker, TrackSet, fusion_params
 

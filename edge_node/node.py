@@ -85,9 +85,9 @@ def _stamp_s(ns: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
+    from schemas.shell.signals import stop_event
     from sapcope.warmup import freeze_startup_objects, warm_edge
-    from sapcope.site_args import add_site_arguments, site_from_args
+    from schemas.shell.site_args import add_site_arguments, site_from_args
     from sim.lidar import hallway_rects
 
     ap = argparse.ArgumentParser(prog="sapcope edge", description=__doc__.split("\n\n")[0])
@@ -127,7 +127,7 @@ def _run(site, node, stop, pipe, real, sim_mode, seed, period, counters, cam_sta
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import NodeDetections, WorldTruth
 
-    from sapcope.sd_notify import notifier
+    from schemas.shell.sd_notify import notifier
 
     sd = notifier()
     last_kinds: dict[str, str] = {}

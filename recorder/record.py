@@ -187,7 +187,7 @@ class Recorder:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sapcope.site_args import add_site_arguments
+    from schemas.shell.site_args import add_site_arguments
 
     p = argparse.ArgumentParser(prog="sapcope record", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -210,8 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
-    from sapcope.site_args import site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import site_from_args
 
     args = build_parser().parse_args(argv)
     site = site_from_args(args)

@@ -128,8 +128,8 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
 
 def main(argv: list[str] | None = None) -> int:
     from recorder.record import key_expressions
-    from sapcope.signals import stop_event
-    from sapcope.site_args import site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import site_from_args
 
     p = argparse.ArgumentParser(prog="sapcope replay", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

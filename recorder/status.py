@@ -88,8 +88,8 @@ def render(site: str, alive: set[str], health: dict[str, tuple[int, Health]], ra
 def main(argv: list[str] | None = None) -> int:
     from schemas import keys
     from schemas.bus import Bus
-    from sapcope.signals import stop_event
-    from sapcope.site_args import add_site_arguments, site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import add_site_arguments, site_from_args
 
     p = argparse.ArgumentParser(prog="sapcope status", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

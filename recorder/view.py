@@ -81,8 +81,8 @@ def serve(site, *, host: str = "127.0.0.1", port: int = 8765, stop: threading.Ev
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
-    from sapcope.site_args import add_site_arguments, site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import add_site_arguments, site_from_args
 
     p = argparse.ArgumentParser(prog="sapcope view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     module = import_command(COMMANDS[args.command][0], f"sapcope {args.command}")
     if module is None:
         return 2
-    from sapcope.exit_codes import EXIT_MISSING, exit_code
+    from schemas.shell.exit_codes import EXIT_MISSING, exit_code
 
     try:
         return int(module.main(rest) or 0)
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_MISSING
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:  # the unrecoverable ones get one line and their own code (sapcope/exit_codes.py)
+    except Exception as exc:  # the unrecoverable ones get one line and their own code (schemas/shell/exit_codes.py)
         code = exit_code(exc)
         if code is None:
             raise

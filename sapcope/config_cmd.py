@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from sapcope.site_args import env_overrides
+from schemas.shell.site_args import env_overrides
 from schemas.config import SiteConfig, load_site
 from schemas.errors import ConfigError
 

@@ -39,7 +39,7 @@ import random
 import threading
 from dataclasses import dataclass, field
 
-from sapcope.signals import stop_event
+from schemas.shell.signals import stop_event
 
 log = logging.getLogger("sapcope.delay_proxy")
 

@@ -20,7 +20,7 @@ from schemas.bus import run_router
 from schemas.config import load_site
 from schemas.config.zenoh import ZenohConfig
 from schemas.errors import ConfigError
-from sapcope.signals import stop_event
+from schemas.shell.signals import stop_event
 
 log = logging.getLogger(__name__)
 

@@ -131,7 +131,7 @@ def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what:
     Raises BusError if the session can not be opened for a reason other than
     an unreachable router, BusStopped if ``stop`` is set while waiting.
     """
-    from sapcope.sd_notify import notifier  # systemd's watchdog keeps being fed while we wait
+    from schemas.shell.sd_notify import notifier  # systemd's watchdog keeps being fed while we wait
 
     if cfg.config_file is not None:
         try:
@@ -466,7 +466,7 @@ def run_router(zenoh_cfg: ZenohConfig, stop: threading.Event, *, site: str = "ro
     """Run a Zenoh router in this process until ``stop`` is set."""
     if zenoh_cfg.mode != "router":
         zenoh_cfg = zenoh_cfg.model_copy(update={"mode": "router"})
-    from sapcope.sd_notify import notifier
+    from schemas.shell.sd_notify import notifier
 
     sd = notifier()
     with open_session(zenoh_cfg, what="router"):

@@ -2,7 +2,7 @@
 first-order actuator lags, with actuator and odometry noise.
 
     u_act' = (u_cmd - u_act) / tau    (per actuator; speeds and steering have their own tau)
-    x' = f(x, u_act)                  (``central_layer.planning.kinematics.derivatives``)
+    x' = f(x, u_act)                  (``schemas.kinematics.derivatives``)
 Commands are clipped to the robot's absolute bounds (the bridge enforces rate limits).
 """
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from schemas.config.planning import RobotConfig
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from central_layer.planning.geometry import HallwayGeometry
+from schemas.geometry import HallwayGeometry
 from schemas.config.world import HallwayConfig
 
 

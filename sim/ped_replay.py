@@ -114,7 +114,7 @@ class PedestrianReplay:
         self._refresh()
         new = self.active & ~self._was_present
         if new.any() and robot_pose is not None:
-            from central_layer.planning.geometry import rect_point_distance
+            from schemas.geometry import rect_point_distance
 
             length, width = robot_size if robot_size is not None else (2.6, 1.0)
             d = rect_point_distance(np.asarray(robot_pose, float), length, width, self.pos[new])

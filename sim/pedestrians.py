@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import HallwayGeometry, rect_point_closest, wrap_angle
+from schemas.geometry import HallwayGeometry, rect_point_closest, wrap_angle
 from central_layer.planning.sfm import elliptic_repulsion, view_weight, wall_repulsion
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import HallwayGeometry
+from schemas.geometry import HallwayGeometry
 from sim.pedestrians import PedestrianParams, PedestrianSim
 
 ROBOT_START = np.array([1.5, 0.0, 0.0])

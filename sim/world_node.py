@@ -171,7 +171,7 @@ class WorldNode:
         self.robot_u = np.zeros(4)
         self.goal = np.asarray(self.scenario.goals[-1], dtype=float)
         self.tolerance = site.mpc.goal_tolerance_m
-        from central_layer.planning.geometry import HallwayGeometry
+        from schemas.geometry import HallwayGeometry
         from central_layer.plausibility import RobotStateScreen
 
         self.robot_screen = RobotStateScreen(HallwayGeometry.from_config(site.hallway), site.plausibility,
@@ -237,7 +237,7 @@ class WorldNode:
 
         cfg = self.site.sim
         site = self.site.site
-        from sapcope.sd_notify import notifier
+        from schemas.shell.sd_notify import notifier
 
         sd = notifier()
         with Bus(self.site.zenoh, site=site, process="sim", source="world", stop=self.stop_event) as bus:
@@ -357,7 +357,7 @@ class WorldNode:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sapcope.site_args import add_site_arguments
+    from schemas.shell.site_args import add_site_arguments
 
     p = argparse.ArgumentParser(
         prog="sapcope sim",
@@ -383,8 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sapcope.signals import stop_event
-    from sapcope.site_args import site_from_args
+    from schemas.shell.signals import stop_event
+    from schemas.shell.site_args import site_from_args
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")  # no-op under `sapcope`

@@ -120,7 +120,7 @@ def _run(router_port, tmp_path, person_x: float, tracks_for_s: float, seconds: f
 
 
 def test_person_in_front_caps_the_measured_speed_and_the_bed_stops_with_margin(router_port, tmp_path):
-    from central_layer.planning.geometry import rect_point_distance
+    from schemas.geometry import rect_point_distance
 
     # the bed starts at x = 1.5 (front face at 2.8); a person stands 3 m ahead of the front face
     person = np.array([[5.8, 0.0]])

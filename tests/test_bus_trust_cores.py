@@ -14,7 +14,7 @@ from app_layer import command_gate as cg
 from app_layer.watchdog import BridgeController
 from central_layer import plausibility as pl
 from central_layer.perception_node import PerceptionLoop
-from central_layer.planning.geometry import HallwayGeometry
+from schemas.geometry import HallwayGeometry
 from schemas import signing
 from schemas.config import load_site
 from schemas.config.bridge import BridgeConfig

@@ -1,5 +1,5 @@
-"""Settings from the environment (sapcope/site_args.py) and the systemd
-notification protocol (sapcope/sd_notify.py), against a real unix datagram
+"""Settings from the environment (schemas/shell/site_args.py) and the systemd
+notification protocol (schemas/shell/sd_notify.py), against a real unix datagram
 socket as systemd listens on it."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import uuid
 
 import pytest
 
-from sapcope.sd_notify import Notifier
-from sapcope.site_args import add_site_arguments, env_overrides, site_from_args
+from schemas.shell.sd_notify import Notifier
+from schemas.shell.site_args import add_site_arguments, env_overrides, site_from_args
 from schemas.errors import ConfigError
 from tests.test_deploy_files import DEPLOY
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench.planner import PlanningSetup, main, run_episode
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from central_layer.planning.mpc import MPCSolution
 from central_layer.planning.planner import Planner, PlannerInputError
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
@@ -132,7 +132,7 @@ def test_pedestrians_reach_goals_and_avoid_the_robot():
         ps.step(0.02, robot, (2.6, 1.0))
         ids, st = ps.observe()
         if len(ids):
-            from central_layer.planning.geometry import rect_point_distance
+            from schemas.geometry import rect_point_distance
             gaps.append(float(rect_point_distance(robot, 2.6, 1.0, st[:, :2])[0]))
     assert ps.finished[0]                              # walked around the bed to its goal
     assert min(gaps) > 0.25                            # never touched the (standing) bed

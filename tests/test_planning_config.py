@@ -7,7 +7,7 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from central_layer.planning.geometry import HallwayGeometry
+from schemas.geometry import HallwayGeometry
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
 

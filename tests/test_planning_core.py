@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from central_layer.planning import kinematics as kin
-from central_layer.planning.geometry import HallwayGeometry, rect_point_distance
+from schemas import kinematics as kin
+from schemas.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.metrics import clearance_series, collision_count, path_irregularity, run_metrics
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr

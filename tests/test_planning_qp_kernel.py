@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from central_layer.planning import qp_kernel
-from central_layer.planning.geometry import HallwayGeometry, footprint_border_points
+from schemas.geometry import HallwayGeometry, footprint_border_points
 from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF, SocialMPC, human_clearance_rows_reference
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField, convexified_cost

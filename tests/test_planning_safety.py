@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bench.planner import MethodSpec, PlanningSetup, run_episode
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from central_layer.planning.metrics import clearance_series, contact_events, run_metrics
 from central_layer.planning.planner import Planner
 from central_layer.planning.safety import BrakingSafetyFilter

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from central_layer.coverage import CoverageMap
-from central_layer.planning.geometry import footprint_border_points, to_world
+from schemas.geometry import footprint_border_points, to_world
 from sapcope.system import LocalSystem
 from tests.conftest import REPO
 

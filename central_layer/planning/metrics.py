@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import rect_point_distance, wrap_angle
+from schemas.geometry import rect_point_distance, wrap_angle
 
 INTIMATE_M = 0.45
 PERSONAL_M = 1.2

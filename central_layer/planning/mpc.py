@@ -35,9 +35,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from central_layer.planning import qp_kernel
-from central_layer.planning.geometry import HallwayGeometry, wrap_angle, footprint_border_points, footprint_corners_body
+from schemas.geometry import HallwayGeometry, wrap_angle, footprint_border_points, footprint_corners_body
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from schemas.config.planning import MPCConfig, RobotConfig
 

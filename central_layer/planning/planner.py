@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning import kinematics as kin
-from central_layer.planning.geometry import HallwayGeometry, rect_point_distance
+from schemas import kinematics as kin
+from schemas.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import HallwayGeometry, footprint_corners_body, rect_point_distance, to_world
+from schemas.geometry import HallwayGeometry, footprint_corners_body, rect_point_distance, to_world
 from schemas.config.planning import RecoveryConfig
 
 # The pulled-back reference counts as reached this close (along the route) to its target [m].

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning.geometry import wrap_angle
+from schemas.geometry import wrap_angle
 
 
 class RouteError(ValueError):

@@ -42,9 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from central_layer.planning import kinematics as kin
+from schemas import kinematics as kin
 from central_layer.planning import safety_kernel
-from central_layer.planning.geometry import rect_point_distance
+from schemas.geometry import rect_point_distance
 from central_layer.planning.prediction import predict_cvtr
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig

@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from central_layer.planning import kinematics as kin
-from central_layer.planning.geometry import HallwayGeometry, wrap_angle, footprint_border_points, rect_point_closest, to_world
+from schemas import kinematics as kin
+from schemas.geometry import HallwayGeometry, wrap_angle, footprint_border_points, rect_point_closest, to_world
 from schemas.config.planning import MPCConfig, RobotConfig, SFMConfig
 
 

@@ -11,7 +11,7 @@ def stop_event() -> threading.Event:
     stop = threading.Event()
 
     def _handler(signum: int, frame: object) -> None:
-        from sapcope.sd_notify import notifier
+        from schemas.shell.sd_notify import notifier
 
         if not stop.is_set():
             notifier().stopping()  # systemd: the stop is under way (no-op outside systemd)
