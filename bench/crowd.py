@@ -3,7 +3,7 @@
 Windows of a recorded crowd (default: the repository's copy of the ETH "eth" crowd,
 sim/data/crowds/eth.csv, its free space and a bed crossing the main flow), or blind replays of
 the simulator's social-force walkers (recorded with no bed, then replayed: they walk through the
-bed), closed loop as ``sapcope bench planner`` (same loop, plant, metrics and method variants):
+bed), closed loop as ``sapcope bench planner`` (same loop, ``bench.closed_loop``, plant, metrics and method variants):
 
     sapcope bench crowd --windows 12 --json docs/results/crowd_eth.json
     sapcope bench crowd --blind-sim 6p --windows 10 --json docs/results/crowd_blind6p.json
@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import Progress, write_json
-from bench.planner import DEFAULT_SITE, MethodSpec, PlanningSetup, _floats, run_episode
-from central_layer.planning.metrics import clearance_series, contact_events, run_metrics
+from bench.closed_loop import DEFAULT_SITE, MethodSpec, PlanningSetup, episode_metrics, parse_floats, run_episode
+from central_layer.planning.metrics import clearance_series, contact_events
 from sim.crowds import (ETH_CSV, ETH_FREE_SPACE, ETH_GOAL, ETH_START, FreeSpaceError, blind_walkers, crowd_windows,
                         free_space_override)
 from sim.ped_replay import PedestrianReplay, ReplayFileError, _dt_rec, read_pedestrian_csv, tracks_window
@@ -78,8 +78,8 @@ def _windows(args, setup_hallway):
             tr = blind_walkers(args.blind_sim, seed, tl, hallway=setup_hallway)
             mean = float(np.mean([sum(1 for v in tr.values() if v[0, 0] <= t <= v[-1, 0]) for t in np.arange(0, tl, 1.0)]))
             out.append((f"{args.blind_sim}_blind_s{seed}", tr, 0.0, mean, {}))
-        start = _floats(args.start, 3, "start") if args.start else ROBOT_START.copy()
-        wps = np.vstack([start[:2], _floats(args.goal, 2, "goal")]) if args.goal else np.vstack([start[:2], GOAL_1, GOAL_2])
+        start = parse_floats(args.start, 3, "start") if args.start else ROBOT_START.copy()
+        wps = np.vstack([start[:2], parse_floats(args.goal, 2, "goal")]) if args.goal else np.vstack([start[:2], GOAL_1, GOAL_2])
         return out, start, wps, tl, args.free_space
     path = args.pedestrians or ETH_CSV
     eth = path.resolve() == ETH_CSV.resolve()
@@ -92,9 +92,9 @@ def _windows(args, setup_hallway):
         w = tracks_window(tracks, t0, t0 + args.window_s)
         out.append((f"{path.stem}_t{t0:.0f}", w, t0, mean, counts))
     default_start = ETH_START if eth else ROBOT_START
-    start = _floats(args.start, 3, "start") if args.start else default_start.copy()
+    start = parse_floats(args.start, 3, "start") if args.start else default_start.copy()
     if args.goal:
-        wps = np.vstack([start[:2], _floats(args.goal, 2, "goal")])
+        wps = np.vstack([start[:2], parse_floats(args.goal, 2, "goal")])
     else:
         wps = np.vstack([start[:2], ETH_GOAL]) if eth else np.vstack([start[:2], GOAL_1, GOAL_2])
     return out, start, wps, args.time_limit or args.window_s, args.free_space or (ETH_FREE_SPACE if eth else None)
@@ -177,8 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             ids = list(rep.ids)
             ep = run_episode(setup, spec, rep, start, wps, seed=0, time_limit=tl, plant_dt=args.plant_dt,
                              human_ids=ids)
-            met = run_metrics(ep.t, ep.robot, ep.humans, rb.length_m, rb.width_m, rb.human_radius_m,
-                              reached=ep.reached, wall_contact=ep.wall_contact)
+            met = episode_metrics(setup, ep)
             row = {"kind": "window", "window": name, "t0_s": t0, "people_mean": mean, "method": spec.name,
                    "reached": met.reached, "success": met.success, "contacts": met.contacts,
                    "moving_contacts": met.moving_contacts, "avoidable_contacts": met.avoidable_contacts,

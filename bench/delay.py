@@ -1,27 +1,23 @@
 """`sapcope bench delay`: detection quality of the central layer under network delay.
 
 Reproduces the paper's delay experiment in-process with a simulated clock:
-people walk the hallway (`simulate_world`), two nodes report node-level
-detections at their camera rate, every message is delayed by a fixed delay
+people walk the hallway (`sim.truth_world.simulate_world`), two nodes report
+detections at their camera rate (`sim.edge_frames` / `sim.node_detections`), every message is delayed by a fixed delay
 plus jitter before the central layer sees it, and the central layer's output
 at each publish tick is scored against the truth *at that tick*.
 
-Detections (stated plainly): node frames are generated from the walkers'
-true positions and headings with this node-level noise model (the edge
-node's measured accuracy, not its full camera pipeline), documented in
-`NoiseModel`: anisotropic position noise (larger along the viewing ray,
-growing with distance from the node), torso-yaw noise with front/back flips,
-3 % missed people, false detections, camera rate 10 Hz with an independent
-phase per node, edge processing latency 30 +- 5 ms.
+Detections: by default the full simulated edge pipeline (`sim.edge_frames`);
+with `--source synthetic` the node-level noise model `sim.node_detections.NoiseModel`
+(the edge node's measured accuracy, not its camera pipeline).
 
 Delay model: per message `delay = d + jitter`, jitter ~ N(0, (j)^2) with
 `j = jitter_frac * d` (default 0.2, i.e. 200 +- 40 ms) or `--jitter-ms`, the
 total clipped at >= 0; messages can therefore arrive out of order.
 
-Scoring at each tick t (20 Hz, after a 2 s warm-up): confirmed output
-objects vs the true people at t, Hungarian on distance with a 0.5 m match
-radius: TP/FP/FN -> f1, recall; `de_m` mean position error of matches,
-`ae_deg` mean absolute yaw error of matches.
+Scoring at each tick t (20 Hz, after a 2 s warm-up; `sim.cl_loop`): confirmed output
+objects vs the true people at t (`central_layer.track_score.Score`), Hungarian on
+distance with a 0.5 m match radius: TP/FP/FN -> f1, recall; `de_m` mean position
+error of matches, `ae_deg` mean absolute yaw error of matches.
 
 Rows: {"delay_ms", "mode", "f1", "recall", "de_m", "ae_deg"} for modes
 `baseline` and `delay_aware`. With `--fir-reference` also {"delay_ms", "mode":
@@ -41,335 +37,16 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from bench.common import write_json
-from central_layer.baseline import BaselineFuser
-from central_layer.ekf import wrap_angle
 from central_layer.frames import NodeFrame
-from central_layer.tracker import Tracker, TrackSet
+from central_layer.track_score import MATCH_RADIUS_M
+from central_layer.tracker import Tracker
 from schemas.config.tracking import TrackerConfig
-
-MATCH_RADIUS_M = 0.5
-
-
-@dataclass(frozen=True)
-class NoiseModel:
-    """Node-level detection noise (see module docstring)."""
-
-    sigma_across_m: float = 0.05
-    sigma_along_m: float = 0.07
-    sigma_along_per_m: float = 0.012  # growth of the along-ray sd with horizontal range (m/m)
-    yaw_sigma_rad: float = 0.14
-    yaw_flip_prob: float = 0.04
-    miss_prob: float = 0.03
-    false_rate: float = 0.05  # false detections per frame
-    rate_hz: float = 10.0
-    proc_latency_s: float = 0.03
-    proc_jitter_s: float = 0.005
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """A node: id, ceiling position (x, y) and the box it covers [x0, x1, y0, y1]."""
-
-    node_id: str
-    centre: tuple[float, float]
-    region: tuple[float, float, float, float]
-
-
-NODES = (
-    NodeSpec("isn1", (4.5, 0.0), (0.0, 9.5, -1.75, 1.75)),
-    NodeSpec("isn2", (13.0, 2.0), (7.0, 16.0, -1.75, 10.0)),
-)
-
-
-@dataclass(frozen=True)
-class World:
-    """Truth sampled at dt: t (T,), position (T, P, 2), yaw (T, P), velocity (T, P, 2)."""
-
-    t: np.ndarray
-    position: np.ndarray
-    yaw: np.ndarray
-    velocity: np.ndarray
-
-    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Truth at time t, linearly interpolated between samples (yaw along the shorter arc)."""
-        dt = self.t[1] - self.t[0]
-        u = float(np.clip((t - self.t[0]) / dt, 0.0, len(self.t) - 1.0))
-        k = min(int(u), len(self.t) - 2)
-        w = u - k
-        pos = (1.0 - w) * self.position[k] + w * self.position[k + 1]
-        yaw = wrap_angle(self.yaw[k] + w * wrap_angle(self.yaw[k + 1] - self.yaw[k]))
-        return pos, yaw
-
-
-_CENTRELINE = np.array([[0.8, 0.0], [14.25, 0.0], [14.25, 9.2]])
-
-
-def _dense_polyline(pts: np.ndarray, step: float = 0.02, corner_r: float = 1.2) -> np.ndarray:
-    """Centreline sampled every `step` m with the corner rounded to radius `corner_r`."""
-    a, c, b = pts
-    d1 = (c - a) / np.linalg.norm(c - a)
-    d2 = (b - c) / np.linalg.norm(b - c)
-    p1, p2 = c - d1 * corner_r, c + d2 * corner_r
-    seg1 = a + np.outer(np.arange(0, np.linalg.norm(p1 - a), step), d1)
-    ang0 = np.arctan2(d1[1], d1[0]) + np.pi / 2  # left turn: centre on the left
-    centre = p1 + corner_r * np.array([-d1[1], d1[0]])
-    th = np.arange(0, np.pi / 2, step / corner_r)
-    arc = centre + corner_r * np.stack([np.cos(ang0 - np.pi + th), np.sin(ang0 - np.pi + th)], -1)
-    seg2 = p2 + np.outer(np.arange(0, np.linalg.norm(b - p2), step), d2)
-    return np.vstack([seg1, arc, seg2, b[None]])
-
-
-def simulate_world(n_people: int, duration_s: float, seed: int, dt: float = 0.01) -> World:
-    """Pedestrians walking the L-shaped hallway, sampled every dt.
-
-    Each person walks the hallway centreline in their own lane at their own
-    preferred speed (N(1.2, 0.15) m/s), steering with pure pursuit towards a
-    point 2 m ahead in the lane (turn rate <= 1.5 rad/s), changes lane now and
-    then, stops now and then for 1-3 s, and at the end of the hallway turns
-    around (a slow U-turn) into a new lane. People walking both ways meet
-    and pass each other. Heading = walking direction (the torso faces it).
-    """
-    rng = np.random.default_rng(seed)
-    line = _dense_polyline(_CENTRELINE)
-    tang = np.gradient(line, axis=0)
-    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-    normal = np.stack([-tang[:, 1], tang[:, 0]], -1)
-    L = line.shape[0]
-    P = n_people
-    idx = rng.integers(int(0.05 * L), int(0.95 * L), P)
-    direction = np.where(rng.random(P) < 0.5, 1, -1)
-    lane = rng.uniform(-0.9, 0.9, P)
-    pos = line[idx] + lane[:, None] * normal[idx]
-    heading = np.arctan2(tang[idx, 1] * direction, tang[idx, 0] * direction)
-    pref = np.clip(rng.normal(1.2, 0.15, P), 0.8, 1.6)
-    speed = pref.copy()
-    stop_until = np.full(P, -1.0)
-    T = int(round(duration_s / dt)) + 1
-    out_p = np.empty((T, P, 2))
-    out_y = np.empty((T, P))
-    out_v = np.empty((T, P, 2))
-    look = int(2.0 / 0.02)
-    for k in range(T):
-        t = k * dt
-        # nearest centreline sample (searched near the last one)
-        for i in range(P):
-            lo, hi = max(0, idx[i] - 30), min(L, idx[i] + 31)
-            idx[i] = lo + int(np.argmin(np.sum((line[lo:hi] - pos[i]) ** 2, axis=1)))
-        at_end = ((direction > 0) & (idx >= L - 1 - 15)) | ((direction < 0) & (idx <= 15))
-        direction = np.where(at_end, -direction, direction)
-        lane = np.where(at_end, rng.uniform(-0.9, 0.9, P), lane)
-        # occasional lane change and stop
-        lane = np.where(rng.random(P) < dt / 15.0, rng.uniform(-0.9, 0.9, P), lane)
-        start_stop = (rng.random(P) < dt / 25.0) & (stop_until < t)
-        stop_until = np.where(start_stop, t + rng.uniform(1.0, 3.0, P), stop_until)
-        j = np.clip(idx + direction * look, 0, L - 1)
-        target = line[j] + lane[:, None] * normal[j]
-        err = np.angle(np.exp(1j * (np.arctan2(target[:, 1] - pos[:, 1], target[:, 0] - pos[:, 0]) - heading)))
-        turn = np.clip(2.0 * err, -1.5, 1.5)
-        want = np.where(stop_until > t, 0.0, pref * np.clip(1.0 - np.abs(err) / 2.0, 0.35, 1.0))
-        speed = speed + np.clip(want - speed, -1.5 * dt, 1.0 * dt)  # decelerate <= 1.5, accelerate <= 1 m/s^2
-        heading = np.angle(np.exp(1j * (heading + np.where(speed > 0.05, turn, 0.0) * dt)))
-        vel = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
-        out_p[k], out_y[k], out_v[k] = pos, heading, vel
-        pos = pos + vel * dt
-    return World(np.arange(T) * dt, out_p, out_y, out_v)
-
-
-def _in_region(p: np.ndarray, r: tuple[float, float, float, float]) -> np.ndarray:
-    return (p[:, 0] >= r[0]) & (p[:, 0] <= r[1]) & (p[:, 1] >= r[2]) & (p[:, 1] <= r[3])
-
-
-def synthetic_frames(
-    world: World,
-    nodes: tuple[NodeSpec, ...] = NODES,
-    noise: NoiseModel = NoiseModel(),
-    seed: int = 0,
-    clock_offsets_s: dict[str, float] | None = None,
-) -> list[NodeFrame]:
-    """Node frames (pose-level, no views) from the truth; `arrival` = capture + processing.
-
-    `clock_offsets_s[node]` is added to that node's stamps (its clock runs off);
-    arrival times stay on the true clock.
-    """
-    rng = np.random.default_rng(seed)
-    offsets = clock_offsets_s or {}
-    out = []
-    period = 1.0 / noise.rate_hz
-    for spec in nodes:
-        phase = rng.uniform(0, period)
-        t = world.t[0] + phase
-        while t <= world.t[-1]:
-            pos, yaw = world.at(t)
-            seen = _in_region(pos, spec.region) & (rng.random(pos.shape[0]) >= noise.miss_prob)
-            idx = np.flatnonzero(seen)
-            P = idx.size
-            ray = pos[idx] - np.asarray(spec.centre)
-            rng_m = np.linalg.norm(ray, axis=1)
-            e = np.where(rng_m[:, None] > 1e-6, ray / np.maximum(rng_m, 1e-6)[:, None], np.array([1.0, 0.0]))
-            n = np.stack([-e[:, 1], e[:, 0]], -1)
-            s_al = noise.sigma_along_m + noise.sigma_along_per_m * rng_m
-            s_ac = np.full(P, noise.sigma_across_m)
-            C = s_al[:, None, None] ** 2 * e[:, :, None] * e[:, None, :] + s_ac[:, None, None] ** 2 * n[:, :, None] * n[:, None, :]
-            meas = pos[idx] + rng.normal(size=(P, 1)) * s_al[:, None] * e + rng.normal(size=(P, 1)) * s_ac[:, None] * n
-            y = yaw[idx] + rng.normal(0, noise.yaw_sigma_rad, P)
-            y = np.where(rng.random(P) < noise.yaw_flip_prob, y + np.pi, y)
-            score = rng.uniform(0.6, 1.0, P)
-            nf = rng.poisson(noise.false_rate)
-            if nf:
-                r = spec.region
-                fp = np.stack([rng.uniform(r[0], r[1], nf), rng.uniform(r[2], r[3], nf)], -1)
-                meas = np.concatenate([meas, fp])
-                C = np.concatenate([C, np.broadcast_to(np.eye(2) * 0.08**2, (nf, 2, 2))])
-                y = np.concatenate([y, rng.uniform(-np.pi, np.pi, nf)])
-                score = np.concatenate([score, rng.uniform(0.3, 0.6, nf)])
-            K = meas.shape[0]
-            pose = np.concatenate([meas, wrap_angle(y)[:, None]], axis=1)
-            pose_cov = np.zeros((K, 3, 3))
-            pose_cov[:, :2, :2] = C
-            pose_cov[:, 2, 2] = noise.yaw_sigma_rad**2
-            arrival = t + noise.proc_latency_s + abs(rng.normal(0, noise.proc_jitter_s))
-            out.append(
-                NodeFrame(
-                    node_id=spec.node_id,
-                    stamp=float(t + offsets.get(spec.node_id, 0.0)),
-                    arrival=float(arrival),
-                    pose=pose,
-                    pose_cov=pose_cov,
-                    score=score,
-                )
-            )
-            t += period
-    return out
-
-
-def edge_frames(
-    world: World,
-    site=None,
-    seed: int = 0,
-    rate_hz: float = 10.0,
-    clock_offsets_s: dict[str, float] | None = None,
-    proc_latency_s: float = 0.03,
-) -> list[NodeFrame]:
-    """Node frames from the full simulated edge pipeline (EDGE's cores), cameras triggered together.
-
-    The world's people get anthropometric bodies and a walking gait
-    (`sim.skeleton`), every node's virtual cameras and LiDAR render them with the
-    reference detector noise (`sim.detector_noise`, `sim.lidar`) and the node's
-    pipeline (`edge_node.pipeline.EdgePipeline`, with LiDAR) estimates the
-    poses; the frames carry the per-view Gaussians, so the CL fuses them by
-    multi-view MLE. `arrival` = capture + `proc_latency_s`.
-    """
-    from edge_node.pipeline import EdgePipeline
-    from schemas.config import load_site
-    from sim.camera import VirtualCamera
-    from sim.detector_noise import SimFrame, SimKeypointDetector
-    from sim.lidar import SimLidar, hallway_rects
-    from sim.skeleton import advance_phase, pose_joints, sample_bodies
-
-    if site is None:
-        from pathlib import Path
-
-        site = load_site(Path(__file__).resolve().parent.parent / "deploy" / "site.toml")
-    rng = np.random.default_rng(seed)
-    offsets = clock_offsets_s or {}
-    rects = hallway_rects(site.hallway)
-    P = world.position.shape[1]
-    body = sample_bodies(P, rng)
-    phase = rng.uniform(0, 2 * np.pi, P)
-    sensors = []
-    for node in site.nodes:
-        dets = [SimKeypointDetector(VirtualCamera(c), site.perception.sim_noise, rng) for c in node.cameras]
-        lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
-        sensors.append((node, EdgePipeline(node, site.perception, rects), dets, lidar))
-    out = []
-    period = 1.0 / rate_hz
-    t = float(world.t[0])
-    while t <= world.t[-1]:
-        pos, yaw = world.at(t)
-        k = int(round((t - world.t[0]) / (world.t[1] - world.t[0])))
-        speed = np.nan_to_num(np.linalg.norm(world.velocity[min(k, len(world.t) - 1)], axis=1))
-        here = np.isfinite(pos[:, 0]) & np.isfinite(yaw)  # recorded people are absent (NaN) at times
-        joints = pose_joints(np.where(here[:, None], pos, 0.0), np.where(here, yaw, 0.0), speed, phase, body)
-        frame = SimFrame(joints=joints[here], person_id=np.flatnonzero(here).astype(np.int64),
-                         stature=body.stature[here])
-        for node, pipe, dets, lidar in sensors:
-            d2 = [d.detect(frame, t) for d in dets]
-            scan = lidar.scan(frame, t) if lidar is not None else None
-            ef = pipe.process(d2, scan, use_lidar=True)
-            out.append(NodeFrame.from_fields(ef, t + offsets.get(node.id, 0.0), t + proc_latency_s))
-        phase = advance_phase(phase, speed, body, period)
-        t += period
-    return out
-
-
-def delay_frames(frames: list[NodeFrame], delay_s: float, jitter_s: float, seed: int, nodes: set[str] | None = None) -> list[NodeFrame]:
-    """Add `delay_s + N(0, jitter_s^2)` (total >= 0) to each frame's arrival (only `nodes`, if given)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for f in frames:
-        d = max(0.0, delay_s + rng.normal(0.0, jitter_s)) if jitter_s > 0 else delay_s
-        if nodes is not None and f.node_id not in nodes:
-            d = 0.0
-        out.append(f.with_times(arrival=f.arrival + d))
-    return out
-
-
-@dataclass
-class Score:
-    tp: int = 0
-    fp: int = 0
-    fn: int = 0
-    dist_sum: float = 0.0
-    yaw_sum: float = 0.0
-    n_match: int = 0
-
-    def add(self, est: TrackSet, truth_pos: np.ndarray, truth_yaw: np.ndarray, radius: float = MATCH_RADIUS_M) -> None:
-        E = est.state[:, :2]
-        if E.shape[0] and truth_pos.shape[0]:
-            D = np.linalg.norm(E[:, None] - truth_pos[None], axis=-1)
-            r, c = linear_sum_assignment(np.where(D <= radius, D, 1e6))
-            ok = D[r, c] <= radius
-            r, c = r[ok], c[ok]
-        else:
-            r = c = np.zeros(0, int)
-        self.tp += r.size
-        self.fp += E.shape[0] - r.size
-        self.fn += truth_pos.shape[0] - r.size
-        if r.size:
-            self.dist_sum += float(np.linalg.norm(E[r] - truth_pos[c], axis=1).sum())
-            self.yaw_sum += float(np.abs(wrap_angle(est.state[r, 2] - truth_yaw[c])).sum())
-            self.n_match += r.size
-
-    def row(self) -> dict:
-        f1 = 2 * self.tp / max(1, 2 * self.tp + self.fp + self.fn)
-        return {
-            "f1": round(f1, 4),
-            "recall": round(self.tp / max(1, self.tp + self.fn), 4),
-            "de_m": round(self.dist_sum / max(1, self.n_match), 4),
-            "ae_deg": round(float(np.degrees(self.yaw_sum / max(1, self.n_match))), 3),
-        }
-
-
-def run_cl(
-    frames: list[NodeFrame],
-    world: World,
-    mode: str,
-    cfg: TrackerConfig,
-    *,
-    tick_hz: float = 20.0,
-    warmup_s: float = 2.0,
-    covered=None,
-) -> Score:
-    """Feed frames to a fresh CL of ``mode`` in arrival order on a simulated clock; score it at every tick."""
-    cl = Tracker(cfg) if mode == "delay_aware" else BaselineFuser(cfg)
-    return run_cl_with(cl, frames, world, tick_hz=tick_hz, warmup_s=warmup_s, covered=covered)
-
-
-def _covered(pos: np.ndarray) -> np.ndarray:
-    m = np.zeros(pos.shape[0], bool)
-    for spec in NODES:
-        m |= _in_region(pos, spec.region)
-    return m
+from sim.cl_loop import run_cl, run_cl_with
+from sim.edge_frames import edge_frames
+from sim.node_detections import covered, delay_frames, jitter_s, synthetic_frames
+from sim.ped_replay import ReplayFileError
+from sim.recorded_world import recorded_world
+from sim.truth_world import World, simulate_world
 
 
 def bench_inputs(n_people: int, duration_s: float, seed: int, source: str) -> tuple[World, list[NodeFrame]]:
@@ -377,11 +54,6 @@ def bench_inputs(n_people: int, duration_s: float, seed: int, source: str) -> tu
     world = simulate_world(n_people, duration_s, seed)
     frames = edge_frames(world, seed=seed + 1) if source == "edge" else synthetic_frames(world, seed=seed + 1)
     return world, frames
-
-
-def jitter_s(delay_ms: float, jitter_frac: float = 0.2, jitter_ms: float | None = None) -> float:
-    """The jitter sd (s) of a delay: `jitter_ms` if given, else `jitter_frac` of the delay."""
-    return (jitter_ms if jitter_ms is not None else jitter_frac * delay_ms) / 1000.0
 
 
 def delay_rows(
@@ -404,7 +76,7 @@ def delay_rows(
     for d in delays_ms:
         fr = delay_frames(frames, d / 1000.0, jitter_s(d, jitter_frac, jitter_ms), seed=seed + 2)
         for mode in ("baseline", "delay_aware"):
-            s = run_cl(fr, world, mode, cfg, covered=_covered)
+            s = run_cl(fr, world, mode, cfg, covered=covered)
             rows.append({"delay_ms": float(d), "mode": mode, **s.row()})
     return rows
 
@@ -442,29 +114,6 @@ def clock_offset_rows(
             }
         )
     return rows
-
-
-def run_cl_with(cl, frames, world, *, tick_hz: float = 20.0, warmup_s: float = 2.0, covered=_covered) -> Score:
-    """Feed frames to a given CL object (to inspect it afterwards) in arrival order on a
-    simulated clock; score its output at every tick, on the people ``covered(pos)``
-    selects (None: everyone)."""
-    order = sorted(frames, key=lambda f: f.arrival)
-    score = Score()
-    i = 0
-    t = world.t[0]
-    while t <= world.t[-1]:
-        while i < len(order) and order[i].arrival <= t:
-            cl.ingest(order[i])
-            i += 1
-        cl.step(t)
-        out = cl.tracks_at(t, confirmed_only=True)
-        out = out.select(out.track_class == 0)
-        if t >= world.t[0] + warmup_s:
-            pos, yaw = world.at(t)
-            keep = covered(pos) if covered is not None else np.ones(pos.shape[0], bool)
-            score.add(out, pos[keep], yaw[keep])
-        t += 1.0 / tick_hz
-    return score
 
 
 FIR_WINDOW = 20  # detections (2 s at 10 Hz) the reference predictor looks back
@@ -523,7 +172,7 @@ def fir_reference_rows(
                 for n in newest.values():
                     for node, b, k in seq_of.get(id(frames[n]), ()):
                         s = by_track[(node, b)]
-                        if k < W or s[k][0] - s[k - W][0] > (W + 0.5) / rate_hz or not _covered(truth[b : b + 1])[0]:
+                        if k < W or s[k][0] - s[k - W][0] > (W + 0.5) / rate_hz or not covered(truth[b : b + 1])[0]:
                             continue
                         p = np.array([q for _, q in s[k - W : k + 1]])
                         X.append(p[:-1][::-1] - p[-1])
@@ -580,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="also fit the best fixed linear predictor of the delayed detections (fir_reference_rows)")
     ap.add_argument("--pedestrians", type=Path, default=None, metavar="CSV",
                     help="recorded walkers (t,id,x,y) instead of the simulated ones: windows of the recording "
-                         "inside the hallway's coverage (bench.delay_recorded; e.g. sim/data/crowds/eth.csv)")
+                         "inside the hallway's coverage (sim.recorded_world; e.g. sim/data/crowds/eth.csv)")
     ap.add_argument("--windows", type=int, default=3, help="with --pedestrians: how many windows")
     ap.add_argument("--window-s", type=float, default=40.0, help="with --pedestrians: seconds per window")
     ap.add_argument("--quick", action="store_true", help="12 s of synthetic frames (checking only)")
@@ -592,9 +241,6 @@ def main(argv: list[str] | None = None) -> int:
         a.window_s = min(a.window_s, 12.0)
     tag = {}
     if a.pedestrians is not None:
-        from bench.delay_recorded import recorded_world
-        from sim.ped_replay import ReplayFileError
-
         try:
             world, windows = recorded_world(a.pedestrians, a.windows, a.window_s)
         except (ReplayFileError, ValueError) as exc:

@@ -4,7 +4,7 @@ One pair of weights says little about two fields; the honest comparison of the p
 planner (asymmetric personal-space field, `mpc.ps_weight`) with MPC+PF (symmetric
 potential field, `baselines.pf.weight`) is each planner's clearance against its travel
 time over a range of its field weight. For every scenario, method and weight factor f,
-`--runs` closed-loop runs of `bench.planner.run_episode` (the planner bench's own loop,
+`--runs` closed-loop runs of `bench.closed_loop.run_runs` (the planner bench's own loop,
 true human states, the site's configuration with only that weight scaled by f):
 
     sapcope bench pareto --humans 4,6 --runs 10 --factors 0.25,0.5,1,2,4 --json docs/results/pareto.json
@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import Progress, write_json
-from bench.planner import DEFAULT_SITE, PlanningSetup, _summary, run_episode
-from central_layer.planning.metrics import run_metrics
+from bench.closed_loop import DEFAULT_SITE, PlanningSetup, run_runs, summary
 from sim.hallway import hallway_geometry
 from sim.scenarios import scenario
 
@@ -53,17 +52,15 @@ def sweep(setup: PlanningSetup, scenarios: list[str], factors: list[float], runs
             for m in METHODS:
                 for f in factors:
                     s, w = weighted(setup, m, f)
-                    metrics, solves = [], []
-                    for r in range(runs):
-                        sc = scenario(name, seed + r)
-                        ep = run_episode(s, m, sc.pedestrians(geom), sc.robot_start, sc.robot_waypoints, seed=seed + r,
-                                         time_limit=sc.time_limit_s, plant_dt=plant_dt, n_humans=len(sc.starts))
-                        metrics.append(run_metrics(ep.t, ep.robot, ep.humans, s.robot.length_m, s.robot.width_m,
-                                                   s.robot.human_radius_m, reached=ep.reached,
-                                                   wall_contact=ep.wall_contact))
-                        solves.append(ep.solve_ms)
+                    def case(sd, name=name):
+                        sc = scenario(name, sd)
+                        return sc.pedestrians(geom), sc.robot_start, sc.robot_waypoints, len(sc.starts), None, sc.time_limit_s
+
+                    def on_run(r, ep, met, name=name, m=m, f=f):
                         bar.update(note=f"{name} {m} x{f:g} run {r}")
-                    row = _summary(name, m, metrics, np.concatenate(solves))
+
+                    metrics, eps = run_runs(s, m, case, runs, seed=seed, plant_dt=plant_dt, on_run=on_run)
+                    row = summary(name, m, metrics, np.concatenate([e.solve_ms for e in eps]))
                     rows.append({"scenario": name, "method": m, "factor": float(f), "weight": float(w),
                                  **{k: v for k, v in row.items() if k not in ("scenario", "method")}})
     return rows

@@ -1,10 +1,30 @@
 """`sapcope bench planner`: the paper's planning table on the simulated hallway.
 
-Closed loop in-process with a simulated clock, on the true human states (the
-tracker is not in the loop): planner at 1/T_s (10 Hz), bed plant and
-pedestrians at a finer step (``--plant-dt``, default 0.02 s).
+Closed loop in-process with a simulated clock (``bench.closed_loop``): planner at 1/T_s (10 Hz),
+bed plant and pedestrians at a finer step (``--plant-dt``, default 0.02 s).
 
     sapcope bench planner --humans 2,4,6 --runs 10 --methods sfm,mpc_pf,proposed --json out.json
+
+Who feeds the planners (``--input``, a comma list; every row says which fed it):
+``truth`` (default) the true human states, the tracker not in the loop; ``perceived`` the central
+layer's confirmed person tracks (``sim.perceived_people``): two simulated nodes detect the people
+at 10 Hz with the node-level detection model (``sim.node_detections``: the edge node's measured
+accuracy, misses, false detections, yaw flips; not the camera pipeline, see below), each frame is
+delayed by ``--delay-ms`` (100) + N(0, ``--jitter-ms``^2) (20 % of the delay, as in the paper's
+delay experiment), and the site's ``PerceptionLoop`` (the delay-aware tracker ``sapcope central``
+runs: fusion, IMM tracking, out-of-order re-filtering, extrapolation to the plan time) gives the
+planner its people and their position sd. The node-level model, not the full edge pipeline
+(``sim.edge_frames``): that costs about 15 ms of CPU per node frame (4 people, measured on the
+shared machine under load), some 14 min of CPU for the perceived table's ~54 000 node frames on
+top of the planners, beyond the ~20 min the whole table may take here. The episode records and scores the true people.
+
+Protocol (``--protocol``): ``ours`` (default) drives every scenario to goal 2 at the site's
+``mpc.v_ref`` (0.55 m/s), the table as before; ``paper`` as the paper ran it: 2p and 4p end at
+goal 1 (12.75 m), 6p at goal 2 (21.5 m), at ``mpc.v_ref`` = ``PAPER_V_REF_M_S`` (0.7 m/s, the
+bed's limit: the paper covers 12 m in 17.8 s, an average only a cruise at the limit gives).
+
+    sapcope bench planner --humans 2,4,6 --runs 10 --input truth,perceived --protocol paper \
+        --json docs/results/planner_paper.json
 
 The robot, MPC, PS field, baselines and hallway come from the site config (``--site``, default
 deploy/site.toml): the table describes the planner configuration the deployed system runs.
@@ -21,15 +41,16 @@ as the site config says, off for the two baselines, which stay the published met
 monitor, ``app_layer.separation``, run in the loop as the bridge runs it: on the true people as
 Tracks, before the bridge's rate limiter, at the plant step), e.g. ``proposed:nofilter:monitor``.
 
-Rows (one per scenario x method): scenario, method, runs, successes (reached with no moving
+Rows (one per scenario x input x method): scenario, method, runs, successes (reached with no moving
 contact), reached, collisions, contacts, moving_contacts, avoidable_contacts (sums over runs;
 ``central_layer.planning.metrics``), stopped_time_s (mean), safety_slowed / safety_brake
 (filter interventions, sum), monitor_interventions (sum), clearance_mean_m, clearance_std_m
 (of each run's minimum clearance), distance_*, time_* (travelled), intimate_time_s (mean per
-run), solve_ms_p50/p99/max (planner compute time per step). Beside the JSON: ``<stem>_trajectories_<scenario>.png``
-(first run of every method, like the paper's figures) and ``<stem>_compute.png``
+run), solve_ms_p50/p99/max (planner compute time per step), input, protocol. Beside the JSON: ``<stem>_trajectories_<scenario>.png``
+(first run of every method, like the paper's figures; ``..._<scenario>_perceived.png`` for the
+perceived input) and ``<stem>_compute.png``
 (violin plot of compute time per scenario and method). ``--out DIR`` writes every
-run as ``DIR/<scenario>_<method>_<run>.npz``: t (T,), robot (T,3), u (T,4) applied
+run as ``DIR/<scenario>_<method>[_perceived]_<run>.npz``: t (T,), robot (T,3), u (T,4) applied
 inputs, humans (T,H,3) [x, y, yaw] (NaN when absent), robot_length, robot_width,
 human_radius; plus ``DIR/<scenario>_<method>_<run>_metrics.json`` with every metric.
 """
@@ -39,211 +60,27 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from schemas import kinematics as kin
+from bench.closed_loop import (DEFAULT_SITE, MethodSpec, PlanningSetup, parse_floats, run_episode, run_runs,
+                               summary)
+from bench.common import Progress, json_safe, write_json
+from central_layer.perception_node import PerceptionLoop
+from central_layer.planning.planner import METHODS
 from schemas.config import load_site
-from central_layer.planning.metrics import run_metrics
-from central_layer.planning.planner import METHODS, Planner
-from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
-from schemas.config.bridge import BridgeConfig
-from schemas.config.safety import SafetyConfig
-from schemas.config.world import HallwayConfig
-from sim.bed_plant import BedPlant
-from sim.hallway import hallway_geometry
-from sim.ped_replay import PedestrianReplay
+from schemas.config.planning import RobotConfig
+from schemas.geometry import footprint_corners_body, to_world
+from sim.crowds import FreeSpaceError, free_space_override
+from sim.hallway import draw_hallway, hallway_geometry
+from sim.node_detections import jitter_s
+from sim.ped_replay import PedestrianReplay, ReplayFileError, read_pedestrian_csv
+from sim.perceived_people import PerceivedPeople
 from sim.scenarios import GOAL_1, GOAL_2, scenario
 
-from bench.common import Progress, json_safe, write_json
-
-DEFAULT_SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
-
-
-@dataclass
-class PlanningSetup:
-    robot: RobotConfig
-    mpc: MPCConfig
-    ps: PSFieldConfig
-    baselines: BaselinesConfig
-    hallway: HallwayConfig
-    safety: SafetyConfig = SafetyConfig()
-    bridge: BridgeConfig = BridgeConfig()
-
-    @staticmethod
-    def default() -> "PlanningSetup":
-        """The built-in defaults of the config models."""
-        return PlanningSetup(RobotConfig(), MPCConfig(), PSFieldConfig(), BaselinesConfig(), HallwayConfig())
-
-    @staticmethod
-    def from_site(path: Path | str = DEFAULT_SITE, overrides: list[str] | None = None) -> "PlanningSetup":
-        """The planning sections of a site config (what ``sapcope central`` runs)."""
-        site = load_site(Path(path), list(overrides or []))
-        return PlanningSetup(site.robot, site.mpc, site.ps_field, site.baselines, site.hallway, site.safety,
-                             site.bridge)
-
-
-VARIANTS = ("filter", "nofilter", "constraint", "both", "monitor")
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A planner method with its safety layers: ``proposed``, ``proposed:nofilter:monitor``, ..."""
-
-    name: str
-    method: str
-    filter: bool
-    mode: str
-    monitor: bool
-
-    @staticmethod
-    def parse(text: str, setup: "PlanningSetup") -> "MethodSpec":
-        base, *opts = [x.strip() for x in text.split(":")]
-        if base not in METHODS:
-            raise ValueError(f"unknown method {base!r}; choose from {', '.join(METHODS)}")
-        bad = [o for o in opts if o not in VARIANTS]
-        if bad:
-            raise ValueError(f"method {text!r}: unknown variant(s) {', '.join(bad)}; choose from {', '.join(VARIANTS)}")
-        filt = setup.safety.enabled if base == "proposed" else False
-        mode = setup.safety.mode
-        for o in opts:
-            if o == "filter":
-                filt = True
-            elif o == "nofilter":
-                filt = False
-            elif o in ("constraint", "both"):
-                filt, mode = True, o
-        return MethodSpec(text, base, filt, mode, "monitor" in opts)
-
-    def safety(self, setup: "PlanningSetup") -> SafetyConfig | None:
-        return setup.safety.model_copy(update={"enabled": True, "mode": self.mode}) if self.filter else None
-
-
-@dataclass
-class Episode:
-    t: np.ndarray            # (T,)
-    robot: np.ndarray        # (T, 3)
-    u: np.ndarray            # (T, 4) applied (commanded) input held over each sample
-    humans: np.ndarray       # (T, H, 3)
-    solve_ms: np.ndarray     # (steps,)
-    status: list
-    reached: bool
-    wall_contact: bool
-    safety: dict | None = None       # filter interventions {"slowed", "brake"}
-    monitor: dict | None = None      # monitor interventions by reason
-
-
-def run_episode(setup: PlanningSetup, method: str | MethodSpec, people, robot_start, waypoints, *, seed: int,
-                time_limit: float, plant_dt: float = 0.02, n_humans: int | None = None,
-                human_ids=None) -> Episode:
-    """One closed-loop run; ``people`` has ``step(dt, robot_pose, robot_size, robot_velocity)`` and ``observe()``.
-    ``method``: a name (the default layers of ``MethodSpec.parse``) or a ``MethodSpec``."""
-    spec = method if isinstance(method, MethodSpec) else MethodSpec.parse(method, setup)
-    geom = hallway_geometry(setup.hallway)
-    planner = Planner(setup.robot, setup.mpc, setup.ps, setup.baselines, geom, method=spec.method,
-                      safety=spec.safety(setup))
-    planner.set_route(np.asarray(waypoints, float))
-    monitor = None
-    if spec.monitor:
-        from app_layer.separation import SeparationMonitor
-
-        monitor = SeparationMonitor(setup.bridge.separation.model_copy(update={"enabled": True}),
-                                    setup.robot.length_m, setup.robot.width_m)
-        rate = np.asarray(setup.bridge.rate_limit, float)
-        u_bridge = np.zeros(4)
-    plant = BedPlant(setup.robot, seed=seed + 7919, pose=robot_start)
-    size = (setup.robot.length_m, setup.robot.width_m)
-    t_s = setup.mpc.t_s
-    n_sub = max(int(round(t_s / plant_dt)), 1)
-    dt = t_s / n_sub
-    ids_all = list(human_ids) if human_ids is not None else list(range(n_humans or 0))
-    col = {int(i): j for j, i in enumerate(ids_all)}
-    T_rec, R_rec, U_rec, H_rec, solve, status = [], [], [], [], [], []
-    u_applied = np.zeros(4)
-    state = plant.state()
-    t = 0.0
-    reached = False
-    wall = False
-    steps = int(np.ceil(time_limit / t_s))
-    for _ in range(steps):
-        ids, hs = people.observe()
-        res = planner.step(t, state.pose, u_applied, hs)
-        solve.append(res.solve_ms)
-        status.append(res.status)
-        if res.done:
-            reached = True
-            _record(T_rec, R_rec, U_rec, H_rec, t, state.pose, res.u0, ids, hs, col, len(ids_all))
-            break
-        u_applied = res.u0
-        for _k in range(n_sub):
-            ids, hs = people.observe()
-            vel = kin.derivatives(plant.pose, plant.u, setup.robot.l_f, setup.robot.l_r)[:2]
-            u_out = u_applied
-            if monitor is not None:
-                # as the bridge: the monitor's cap on the commanded input, then the rate limiter
-                ns = int(round(t * 1e9))
-                monitor.update_tracks(ns, hs, np.zeros(len(hs), np.uint8), np.ones(len(hs), bool))
-                go = kin.derivatives(plant.pose, u_applied, setup.robot.l_f, setup.robot.l_r)[:2]
-                cap = monitor.cap(plant.pose, vel, ns, travel_dir=go)
-                u_lim = monitor.limit(u_applied, cap)
-                u_bridge = np.clip(u_lim, u_bridge - rate * dt, u_bridge + rate * dt)
-                u_out = u_bridge
-            _record(T_rec, R_rec, U_rec, H_rec, t, state.pose, u_out, ids, hs, col, len(ids_all))
-            people.step(dt, plant.pose.copy(), size, vel)
-            state = plant.step(u_out, dt)
-            t += dt
-            if not wall and not geom.footprint_inside(state.pose, *size):
-                wall = True
-        if monitor is not None:
-            u_applied = u_bridge.copy()   # the planner sees what the bridge commands (RobotState.commanded)
-    return Episode(np.array(T_rec), np.array(R_rec), np.array(U_rec), np.array(H_rec).reshape(len(T_rec), len(ids_all), 3),
-                   np.array(solve), status, reached, wall,
-                   dict(planner.safety.interventions) if planner.safety is not None else None,
-                   dict(monitor.interventions) if monitor is not None else None)
-
-
-def _record(T, R, U, H, t, pose, u, ids, hs, col, n):
-    T.append(t)
-    R.append(np.array(pose, float))
-    U.append(np.array(u, float))
-    h = np.full((n, 3), np.nan)
-    for i, s in zip(ids, hs):
-        j = col.get(int(i))
-        if j is not None:
-            h[j] = s[:3]
-    H.append(h)
-
-
-def _summary(scen: str, method: str, metrics: list, solve_ms: np.ndarray, episodes: list | None = None) -> dict:
-    c = np.array([m.clearance_m for m in metrics], float)
-    c = np.where(np.isfinite(c), c, np.nan)
-    d = np.array([m.distance_m for m in metrics])
-    tt = np.array([m.time_s for m in metrics])
-    it = np.array([m.intimate_time_s for m in metrics])
-    f = lambda a: float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
-    s = lambda a: float(np.nanstd(a)) if np.isfinite(a).any() else float("nan")
-    return {
-        "scenario": scen, "method": method, "runs": len(metrics),
-        "successes": int(sum(m.success for m in metrics)),
-        "reached": int(sum(m.reached for m in metrics)),
-        "collisions": int(sum(m.collisions for m in metrics)),
-        "contacts": int(sum(m.contacts for m in metrics)),
-        "moving_contacts": int(sum(m.moving_contacts for m in metrics)),
-        "avoidable_contacts": int(sum(m.avoidable_contacts for m in metrics)),
-        "stopped_time_s": f(np.array([m.stopped_time_s for m in metrics])),
-        "safety_slowed": int(sum((e.safety or {}).get("slowed", 0) for e in episodes or [])),
-        "safety_brake": int(sum((e.safety or {}).get("brake", 0) for e in episodes or [])),
-        "monitor_interventions": int(sum(sum((e.monitor or {}).values()) for e in episodes or [])),
-        "clearance_mean_m": f(c), "clearance_std_m": s(c),
-        "distance_mean_m": f(d), "distance_std_m": s(d),
-        "time_mean_s": f(tt), "time_std_s": s(tt),
-        "intimate_time_s": f(it),
-        "solve_ms_p50": float(np.percentile(solve_ms, 50)) if solve_ms.size else float("nan"),
-        "solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),
-        "solve_ms_max": float(solve_ms.max()) if solve_ms.size else float("nan"),
-    }
+# The loop lives in bench.closed_loop; these names stay importable from here.
+__all__ = ["DEFAULT_SITE", "MethodSpec", "PlanningSetup", "main", "run_episode"]
 
 
 def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: RobotConfig,
@@ -252,9 +89,6 @@ def _plot_trajectories(path: Path, scen: str, geom, episodes: dict, robot: Robot
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
-
-    from schemas.geometry import footprint_corners_body, to_world
-    from sim.hallway import draw_hallway
 
     methods = list(episodes)
     fig, axes = plt.subplots(1, len(methods), figsize=(5.0 * len(methods), 4.6), squeeze=False)
@@ -305,14 +139,22 @@ def _plot_compute(path: Path, solve: dict) -> None:
     plt.close(fig)
 
 
-def _floats(s: str, n: int, name: str) -> np.ndarray:
-    try:
-        v = np.array([float(x) for x in s.split(",")])
-    except ValueError:
-        raise SystemExit(f"--{name} must be {n} comma-separated numbers, got {s!r}") from None
-    if len(v) != n or not np.isfinite(v).all():
-        raise SystemExit(f"--{name} must be {n} comma-separated finite numbers, got {s!r}")
-    return v
+INPUTS = ("truth", "perceived")
+PROTOCOLS = ("ours", "paper")
+# The paper's protocol: the 2- and 4-person runs end at goal 1 (about 12 m from the start), the
+# 6-person run at goal 2 (about 21 m): how many of the scenario's goals the bed drives to.
+PAPER_GOALS = {"2p": 1, "4p": 1, "6p": 2}
+# The paper's bed covers 12 m in 17.8 s, 0.67 m/s on average including its start and stop; with
+# our reference profile (mpc.ref_accel 0.25 m/s^2 up from mpc.v_ref_min, down to the goal) that
+# average needs a cruise at the bed's 0.7 m/s limit (robot.v_max): the speed a user who wants
+# the paper's pace sets. [m/s]
+PAPER_V_REF_M_S = 0.7
+# Network delay of the perceived input by default: the middle of the paper's delay experiment
+# (0-200 ms), with its jitter of 20 % of the delay. [ms]
+DEFAULT_DELAY_MS = 100.0
+# Offset of the perception's seed (node phases, detection noise, delays) from the run's seed,
+# so it draws independently of the people and the plant of the same run.
+PERCEPTION_SEED_OFFSET = 104729
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -324,6 +166,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--humans", default="2,4,6", help="built-in scenarios by participant count, e.g. 2,4,6")
     p.add_argument("--runs", type=int, default=10, help="runs (seeds) per scenario and method")
     p.add_argument("--methods", default="sfm,mpc_pf,proposed", help=f"comma list from {','.join(METHODS)}")
+    p.add_argument("--input", default="truth", dest="inputs",
+                   help="who feeds the planners, comma list: truth (the true people) and/or perceived "
+                   "(the central layer's confirmed tracks of simulated node detections; sim.perceived_people)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="ours",
+                   help="ours: every scenario to goal 2 at the site's mpc.v_ref; paper: 2p/4p to goal 1, 6p to "
+                   f"goal 2, at mpc.v_ref = {PAPER_V_REF_M_S} m/s (a --set mpc.v_ref=... still wins)")
+    p.add_argument("--delay-ms", type=float, default=DEFAULT_DELAY_MS,
+                   help="perceived input: network delay of every node frame [ms]")
+    p.add_argument("--jitter-ms", type=float, default=None,
+                   help="perceived input: sd of the delay's jitter [ms] (default 20 %% of the delay)")
     p.add_argument("--json", required=True, type=Path, help="output JSON path")
     p.add_argument("--site", type=Path, default=DEFAULT_SITE,
                    help="site config whose [robot] [mpc] [ps_field] [baselines] [hallway] are used "
@@ -343,104 +195,134 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _UsageError(ValueError):
+    """A bad combination of options (exit 2 with its message)."""
+
+
+def _replay_case(args):
+    """(name, case) of ``--pedestrians``: case(seed) -> (people, start, waypoints, H, ids, time limit)."""
+    counts: dict = {}
+    tracks = read_pedestrian_csv(args.pedestrians, counts)
+    if any(counts.values()):
+        print("replay warnings: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v), file=sys.stderr)
+    start = parse_floats(args.start, 3, "start") if args.start else np.array([1.5, 0.0, 0.0])
+    wps = np.vstack([start[:2], parse_floats(args.goal, 2, "goal")]) if args.goal else np.vstack([start[:2], GOAL_1, GOAL_2])
+    ids = sorted(tracks)
+
+    def replay_case(seed, tracks=tracks, start=start, wps=wps, ids=ids):
+        rep = PedestrianReplay(tracks, warnings=counts)
+        return rep, start, wps, len(ids), ids, max(args.time_limit, 0.0)
+
+    return args.pedestrians.stem, replay_case
+
+
+def _scenario_cases(args, geom) -> list:
+    """[(name, case)] of the built-in scenarios of ``--humans`` under ``--protocol``."""
+    cases = []
+    for h in [x.strip() for x in args.humans.split(",") if x.strip()]:
+        name = f"{h}p"
+        try:
+            scenario(name, 0)
+        except ValueError as e:
+            raise _UsageError(f"--humans {h}: {e}") from None
+        goals = PAPER_GOALS.get(name, 2) if args.protocol == "paper" else None
+
+        def scen_case(seed, name=name, goals=goals):
+            sc = scenario(name, seed)
+            wps = sc.robot_waypoints if goals is None else sc.robot_waypoints[: goals + 1]
+            return sc.pedestrians(geom), sc.robot_start, wps, len(sc.starts), None, min(sc.time_limit_s, args.time_limit)
+
+        cases.append((name, scen_case))
+    return cases
+
+
+def _perceived(case, site, delay_ms: float, jitter_ms: float | None):
+    """The case with its people seen through the site's central-layer perception (sim.perceived_people)."""
+    def perceived_case(seed):
+        people, start, wps, H, ids, tl = case(seed)
+        seen = PerceivedPeople(people, PerceptionLoop(site, "delay_aware"), delay_s=delay_ms / 1000.0,
+                               jitter_s=jitter_s(delay_ms, jitter_ms=jitter_ms), seed=seed + PERCEPTION_SEED_OFFSET)
+        return seen, start, wps, H, ids, tl
+
+    return perceived_case
+
+
+def _configure(args):
+    """(setup, specs, inputs, site or None) of the options; _UsageError / ValueError / OSError on bad ones."""
+    inputs = [x.strip() for x in args.inputs.split(",") if x.strip()]
+    bad = [x for x in inputs if x not in INPUTS]
+    if bad or not inputs:
+        raise _UsageError(f"--input {args.inputs!r}: choose one or more of {', '.join(INPUTS)}")
+    if "perceived" in inputs and args.pedestrians is not None:
+        raise _UsageError("--input perceived needs the built-in hallway's nodes: not with --pedestrians")
+    overrides = ([f"mpc.v_ref={PAPER_V_REF_M_S}"] if args.protocol == "paper" else []) + list(args.overrides)
+    if args.free_space:
+        try:
+            overrides.append(free_space_override(args.free_space))
+        except FreeSpaceError as e:
+            raise _UsageError(str(e)) from None
+    setup = PlanningSetup.from_site(args.site, overrides)
+    specs = [MethodSpec.parse(m.strip(), setup) for m in args.methods.split(",") if m.strip()]
+    site = load_site(args.site, overrides) if "perceived" in inputs else None
+    return setup, specs, inputs, site
+
+
+def _save_run(out: Path, stem: str, setup: PlanningSetup, ep, met) -> None:
+    """``out/<stem>.npz`` (trajectories) and ``out/<stem>_metrics.json`` of one run."""
+    path = out / stem
+    np.savez_compressed(path.with_suffix(".npz"), t=ep.t, robot=ep.robot, u=ep.u, humans=ep.humans,
+                        robot_length=setup.robot.length_m, robot_width=setup.robot.width_m,
+                        human_radius=setup.robot.human_radius_m)
+    d = met.as_dict()
+    d.update(reached=ep.reached, wall_contact=ep.wall_contact,
+             fallbacks=int(sum(s.startswith("fallback") for s in ep.status)),
+             recovery_steps=int(sum(s.startswith("recovery") for s in ep.status)))
+    Path(f"{path}_metrics.json").write_text(json.dumps(json_safe(d), indent=2))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.runs < 1:
         print("error: --runs must be >= 1", file=sys.stderr)
         return 2
-    overrides = list(args.overrides)
-    if args.free_space:
-        from sim.crowds import FreeSpaceError, free_space_override
-        try:
-            overrides.append(free_space_override(args.free_space))
-        except FreeSpaceError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
     try:
-        setup = PlanningSetup.from_site(args.site, overrides)
-        specs = [MethodSpec.parse(m.strip(), setup) for m in args.methods.split(",") if m.strip()]
-    except (ValueError, OSError) as e:
+        setup, specs, inputs, site = _configure(args)
+        geom = hallway_geometry(setup.hallway)
+        cases = [_replay_case(args)] if args.pedestrians is not None else _scenario_cases(args, geom)
+    except (ValueError, OSError, ReplayFileError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    methods = [sp.name for sp in specs]
-    geom = hallway_geometry(setup.hallway)
-    cases = []  # (scenario name, factory(seed) -> (people, start, waypoints, H, ids, time_limit))
-    if args.pedestrians is not None:
-        from sim.ped_replay import ReplayFileError, read_pedestrian_csv
-        counts: dict = {}
-        try:
-            tracks = read_pedestrian_csv(args.pedestrians, counts)
-        except ReplayFileError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        if any(counts.values()):
-            print("replay warnings: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v), file=sys.stderr)
-        start = _floats(args.start, 3, "start") if args.start else np.array([1.5, 0.0, 0.0])
-        wps = np.vstack([start[:2], _floats(args.goal, 2, "goal")]) if args.goal else np.vstack([start[:2], GOAL_1, GOAL_2])
-        ids = sorted(tracks)
-
-        def replay_case(seed, tracks=tracks, start=start, wps=wps, ids=ids):
-            rep = PedestrianReplay(tracks, warnings=counts)
-            return rep, start, wps, len(ids), ids, max(args.time_limit, 0.0)
-
-        cases.append((args.pedestrians.stem, replay_case))
-    else:
-        for h in [x.strip() for x in args.humans.split(",") if x.strip()]:
-            name = f"{h}p"
-            try:
-                scenario(name, 0)
-            except ValueError as e:
-                print(f"error: --humans {h}: {e}", file=sys.stderr)
-                return 2
-
-            def scen_case(seed, name=name):
-                sc = scenario(name, seed)
-                return sc.pedestrians(geom), sc.robot_start, sc.robot_waypoints, len(sc.starts), None, min(sc.time_limit_s, args.time_limit)
-
-            cases.append((name, scen_case))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-    prog = Progress(len(cases) * len(methods) * args.runs, "planner")
+    prog = Progress(len(cases) * len(inputs) * len(specs) * args.runs, "planner")
     rows, solve_all = [], {}
-    for name, factory in cases:
-        first = {}
-        for spec in specs:
-            m = spec.name
-            metrics, solves, eps = [], [], []
-            for r in range(args.runs):
-                seed = args.seed + r
-                people, start, wps, H, ids, tl = factory(seed)
-                ep = run_episode(setup, spec, people, start, wps, seed=seed, time_limit=tl,
-                                 plant_dt=args.plant_dt, n_humans=H, human_ids=ids)
-                met = run_metrics(ep.t, ep.robot, ep.humans, setup.robot.length_m, setup.robot.width_m,
-                                  setup.robot.human_radius_m, reached=ep.reached, wall_contact=ep.wall_contact)
-                metrics.append(met)
-                solves.append(ep.solve_ms)
-                eps.append(ep)
-                if r == 0:
-                    first[m] = ep
-                if args.out is not None:
-                    stem = args.out / f"{name}_{m}_{r}"
-                    np.savez_compressed(stem.with_suffix(".npz"), t=ep.t, robot=ep.robot, u=ep.u, humans=ep.humans,
-                                        robot_length=setup.robot.length_m, robot_width=setup.robot.width_m,
-                                        human_radius=setup.robot.human_radius_m)
-                    d = met.as_dict()
-                    d.update(reached=ep.reached, wall_contact=ep.wall_contact,
-                             fallbacks=int(sum(s.startswith("fallback") for s in ep.status)),
-                             recovery_steps=int(sum(s.startswith("recovery") for s in ep.status)))
-                    Path(f"{stem}_metrics.json").write_text(json.dumps(json_safe(d), indent=2))
-                prog.update(note=f"{name} {m} run {r}")
-            sm = np.concatenate(solves) if solves else np.zeros(0)
-            solve_all[(name, m)] = sm
-            rows.append(_summary(name, m, metrics, sm, eps))
-        if not args.no_plots and first:
-            _plot_trajectories(args.json.with_name(f"{args.json.stem}_trajectories_{name.replace(':', '_')}.png"), name,
-                               geom, first, setup.robot, factory(args.seed)[2])
+    for name, base_case in cases:
+        for inp in inputs:
+            case = base_case if inp == "truth" else _perceived(base_case, site, args.delay_ms, args.jitter_ms)
+            tag = "" if inp == "truth" else f"_{inp}"
+            first = {}
+            for spec in specs:
+                m = spec.name
+
+                def on_run(r, ep, met, m=m):
+                    if args.out is not None:
+                        _save_run(args.out, f"{name}_{m}{tag}_{r}", setup, ep, met)
+                    prog.update(note=f"{name} {m} {inp} run {r}")
+
+                metrics, eps = run_runs(setup, spec, case, args.runs, seed=args.seed, plant_dt=args.plant_dt,
+                                        on_run=on_run)
+                first[m] = eps[0]
+                sm = np.concatenate([e.solve_ms for e in eps])
+                solve_all[(name, m + tag.replace("_", "/"))] = sm
+                rows.append({**summary(name, m, metrics, sm, eps), "input": inp, "protocol": args.protocol})
+            if not args.no_plots and first:
+                _plot_trajectories(args.json.with_name(f"{args.json.stem}_trajectories_{name.replace(':', '_')}{tag}.png"),
+                                   f"{name}{' ' + inp if tag else ''}", geom, first, setup.robot, base_case(args.seed)[2])
     write_json("planner", rows, args.json)
     if not args.no_plots:
         _plot_compute(args.json.with_name(f"{args.json.stem}_compute.png"), solve_all)
     for row in rows:
-        print(f"{row['scenario']:>6} {row['method']:>9}: success {row['successes']}/{row['runs']} "
+        print(f"{row['scenario']:>6} {row['method']:>9} {row['input']:>9}: success {row['successes']}/{row['runs']} "
               f"coll {row['collisions']} moving {row['moving_contacts']} avoidable {row['avoidable_contacts']} clear {row['clearance_mean_m']:.3f}+-{row['clearance_std_m']:.3f} m "
               f"time {row['time_mean_s']:.1f} s dist {row['distance_mean_m']:.2f} m "
               f"solve p50 {row['solve_ms_p50']:.2f} ms")

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from central_layer.perception_node import person_position_std
 from schemas import kinematics
 from schemas.messages import RobotState
 
@@ -177,14 +178,6 @@ def _coverage_guard(site):
     if not cfg.enabled:
         return None
     return CoverageGuard(CoverageMap.from_site(site), cfg, site.robot.length_m, site.robot.width_m)
-
-
-def person_position_std(ts) -> np.ndarray:
-    """Position standard deviation [m] of the planner's people (confirmed PERSON tracks, the rows of
-    ``PerceptionLoop.humans``): sqrt of the larger of the track's x and y variances. ``(H,)``."""
-    m = ts.confirmed & (ts.track_class == 0)
-    cov = np.asarray(ts.cov, float)[m]
-    return np.sqrt(np.maximum(np.maximum(cov[:, 0, 0], cov[:, 1, 1]), 0.0)) if len(cov) else np.zeros(0)
 
 
 def robot_pose_at(state: RobotState, now_ns: int, robot) -> np.ndarray:

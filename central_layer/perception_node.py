@@ -224,3 +224,11 @@ class PerceptionLoop:
         c = dict(self.counters)
         c.update({f"cl_{k}": int(v) for k, v in self.cl.counters.items()})
         return c
+
+
+def person_position_std(ts) -> np.ndarray:
+    """Position standard deviation [m] of the planner's people (confirmed PERSON tracks, the rows of
+    ``PerceptionLoop.humans``): sqrt of the larger of the track's x and y variances. ``(H,)``."""
+    m = ts.confirmed & (ts.track_class == 0)
+    cov = np.asarray(ts.cov, float)[m]
+    return np.sqrt(np.maximum(np.maximum(cov[:, 0, 0], cov[:, 1, 1]), 0.0)) if len(cov) else np.zeros(0)

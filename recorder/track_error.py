@@ -2,7 +2,7 @@
 tracks follow the sim's truth, and the same for a fresh central layer re-run
 on the recording's detections.
 
-Scoring (``score_recording``), the delay benchmark's (``bench.delay.Score``):
+Scoring (``score_recording``), the delay benchmark's (``central_layer.track_score.Score``):
 at every recorded ``Tracks`` (confirmed person tracks, state at its
 ``stamp_ns``) the true people at that stamp, linearly interpolated between
 the two ``WorldTruth`` samples around it (ids present in both), matched by
@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from central_layer.track_score import Score
 from schemas.codec import decode
 from schemas.messages import Tracks, WorldTruth
 
@@ -62,7 +63,7 @@ def truth_at(stamps: np.ndarray, people: list[dict[int, np.ndarray]], t_ns: int,
 
 
 class _Persons:
-    """The confirmed person tracks of a Tracks message, as bench.delay.Score reads them."""
+    """The confirmed person tracks of a Tracks message, as central_layer.track_score.Score reads them."""
 
     def __init__(self, tracks: Tracks) -> None:
         keep = (tracks.track_class == Tracks.PERSON) & tracks.confirmed
@@ -71,7 +72,6 @@ class _Persons:
 
 def score_recording(path: str | Path, truth_path: str | Path | None = None) -> dict:
     """The tracks of ``path`` against the truth of ``truth_path`` (default the same file)."""
-    from bench.delay import Score
     from recorder.mcap_io import iter_records
 
     stamps, people = _truth_series(truth_path or path)

@@ -3,14 +3,10 @@
 import numpy as np
 import pytest
 
-from bench.delay import (
-    delay_frames,
-    fir_reference_rows,
-    run_cl,
-    run_cl_with,
-    simulate_world,
-    synthetic_frames,
-)
+from bench.delay import fir_reference_rows
+from sim.cl_loop import run_cl, run_cl_with
+from sim.node_detections import delay_frames, synthetic_frames
+from sim.truth_world import simulate_world
 from central_layer.baseline import BaselineFuser
 from central_layer.clock import ClockOffsets
 from central_layer.frames import NodeFrame

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.delay_recorded import CORRIDOR_WIDTH_M, WALL_MARGIN_M, recorded_world
+from sim.recorded_world import CORRIDOR_WIDTH_M, WALL_MARGIN_M, recorded_world
 from bench.detector_mismatch import DetectorNoiseError, mismatched_noise, parse_levels
 from edge_node.pose.yaw_filter import YawFilter
 from schemas.config.perception import SimNoiseConfig
@@ -248,3 +248,26 @@ def test_pareto_scales_only_the_methods_field_weight(tmp_path):
     assert [(r["method"], r["factor"]) for r in rows] == [("proposed", 1.0), ("mpc_pf", 1.0)]
     assert all(r["successes"] == 1 and r["collisions"] == 0 for r in rows)
     assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+# ---------------------------------------------------------------- planner fed by perception
+def test_bench_planner_perceived_input_and_paper_protocol(tmp_path):
+    from bench.planner import main
+
+    js = tmp_path / "paper.json"
+    assert main(["--humans", "2", "--runs", "1", "--methods", "proposed", "--input", "truth,perceived",
+                 "--protocol", "paper", "--json", str(js)]) == 0
+    rows = json.loads(js.read_text())["rows"]
+    assert [(r["scenario"], r["input"], r["protocol"]) for r in rows] == [("2p", "truth", "paper"),
+                                                                           ("2p", "perceived", "paper")]
+    for r in rows:
+        assert r["successes"] == 1 and r["collisions"] == 0
+        assert 12.0 < r["distance_mean_m"] < 13.5  # the paper's 2p route ends at goal 1 (12.75 m away)
+        assert r["time_mean_s"] < 30.0  # at the paper's pace (0.7 m/s), not ours (0.55)
+    assert rows[0]["clearance_mean_m"] != rows[1]["clearance_mean_m"]  # the tracks, not the truth, fed one of them
+    assert (tmp_path / "paper_trajectories_2p.png").stat().st_size > 0
+    assert (tmp_path / "paper_trajectories_2p_perceived.png").stat().st_size > 0
+    assert main(["--input", "radar", "--json", str(js)]) == 2
+    csv = tmp_path / "c.csv"
+    csv.write_text("t,id,x,y\n0,7,9,0.8\n8,7,1,0.8\n")
+    assert main(["--input", "perceived", "--pedestrians", str(csv), "--json", str(js)]) == 2

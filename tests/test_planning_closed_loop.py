@@ -179,9 +179,10 @@ def test_bench_planner_cli_writes_json_npz_and_plots(tmp_path):
     keys = {"scenario", "method", "runs", "successes", "collisions", "clearance_mean_m", "clearance_std_m",
             "distance_mean_m", "distance_std_m", "time_mean_s", "time_std_s", "intimate_time_s", "solve_ms_p50",
             "solve_ms_p99", "solve_ms_max", "reached", "contacts", "moving_contacts", "avoidable_contacts",
-            "stopped_time_s", "safety_slowed", "safety_brake", "monitor_interventions"}
+            "stopped_time_s", "safety_slowed", "safety_brake", "monitor_interventions", "input", "protocol"}
     assert [r["method"] for r in doc["rows"]] == ["proposed", "sfm"]
     assert all(set(r) == keys and r["scenario"] == "crowd" for r in doc["rows"])
+    assert all(r["input"] == "truth" and r["protocol"] == "ours" for r in doc["rows"])
     z = np.load(out / "crowd_proposed_0.npz")
     assert z["robot"].shape[1] == 3 and z["u"].shape[1] == 4 and z["humans"].shape[1:] == (1, 3)
     assert float(z["robot_length"]) == 2.6 and float(z["human_radius"]) == 0.25

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline, make_smoothing_spline
 
-from bench.delay import World
+from sim.truth_world import World
 from sim.ped_replay import read_pedestrian_csv
 
 DEFAULT_CSV = Path(__file__).resolve().parent.parent / "sim" / "data" / "crowds" / "eth.csv"
