@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +33,14 @@ METHODS = ("proposed", "mpc_pf")
 
 
 def weighted(setup: PlanningSetup, method: str, factor: float) -> tuple[PlanningSetup, float]:
-    """The setup with the method's field weight scaled by factor, and that weight."""
+    """The setup with the method's field weight scaled by factor (everything else, the safety filter
+    included, as the site says), and that weight."""
     if method == "proposed":
         w = setup.mpc.ps_weight * factor
-        return PlanningSetup(setup.robot, setup.mpc.model_copy(update={"ps_weight": w}), setup.ps, setup.baselines,
-                             setup.hallway), w
+        return replace(setup, mpc=setup.mpc.model_copy(update={"ps_weight": w})), w
     w = setup.baselines.pf.weight * factor
     pf = setup.baselines.pf.model_copy(update={"weight": w})
-    return PlanningSetup(setup.robot, setup.mpc, setup.ps, setup.baselines.model_copy(update={"pf": pf}),
-                         setup.hallway), w
+    return replace(setup, baselines=setup.baselines.model_copy(update={"pf": pf})), w
 
 
 def sweep(setup: PlanningSetup, scenarios: list[str], factors: list[float], runs: int, seed: int = 0,
