@@ -192,40 +192,6 @@ def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.nda
     return Clusters(cid, c_pos[:n_c], c_cov[:n_c], c_cls[:n_c])
 
 
-def cluster_rows_reference(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *,
-                           gate_chi2: float, gate_m: float) -> Clusters:
-    """`cluster_rows` in numpy (the reference of the compiled path, for tests): the costs from
-    `mahalanobis_cost`, the information form by `inv2`, array operations instead of the kernels."""
-    pos, cov, cls = np.asarray(pos, float), np.asarray(cov, float), np.asarray(cls)
-    n = pos.shape[0]
-    info = inv2(cov)
-    infop = np.einsum("nij,nj->ni", info, pos)
-    c_info, c_infop, c_cls = np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0, cls.dtype)
-    c_pos, c_cov = np.zeros((0, 2)), np.zeros((0, 2, 2))
-    cid = np.full(n, -1, np.int64)
-    for k in range(len(offs) - 1):
-        a, b = int(offs[k]), int(offs[k + 1])
-        if a == b:
-            continue
-        new = np.arange(b - a)
-        if c_cls.size:
-            d2, logdet = mahalanobis_cost(c_pos, c_cov, pos[a:b], cov[a:b])
-            dx = c_pos[:, None, :] - pos[None, a:b, :]
-            adm = (d2 <= gate_chi2) & (np.hypot(dx[..., 0], dx[..., 1]) <= gate_m) & (c_cls[:, None] == cls[None, a:b])
-            asg = gated_assignment(d2 + logdet, adm)
-            r, j, new = asg.pairs[:, 0], asg.pairs[:, 1], asg.unmatched_cols
-            cid[a + j] = r
-            c_info[r] += info[a + j]
-            c_infop[r] += infop[a + j]
-        cid[a + new] = c_cls.size + np.arange(new.size)
-        c_info = np.concatenate([c_info, info[a + new]])
-        c_infop = np.concatenate([c_infop, infop[a + new]])
-        c_cls = np.concatenate([c_cls, cls[a + new]])
-        c_cov = inv2(c_info)
-        c_pos = np.einsum("nij,nj->ni", c_cov, c_infop)
-    return Clusters(cid, c_pos, c_cov, c_cls)
-
-
 def cluster_across_nodes(
     positions: list[np.ndarray],
     covs: list[np.ndarray],
@@ -280,12 +246,3 @@ def _rows22(x) -> np.ndarray:
 def _classes(c) -> np.ndarray:
     """Class labels (N,) as a C-contiguous writeable int64 array."""
     return _writeable(np.ascontiguousarray(c, np.int64).reshape(-1))
-
-
-def inv2(C: np.ndarray) -> np.ndarray:
-    """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
-    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty_like(C)
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out

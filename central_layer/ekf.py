@@ -62,7 +62,7 @@ class ProcessNoise:
     lateral_sigma: float
     # speed / turn-rate decay time constant (s) of the damped (stopping) model; inf = plain CVTR
     speed_tau_s: float = float("inf")
-    # (fields may also be arrays broadcasting to a batch's leading axes: one model per row, imm.stack_noise)
+    # (fields may also be arrays broadcasting to a batch's leading axes: one model per row)
 
 
 def _turn_terms(yaw: np.ndarray, w: np.ndarray, T: np.ndarray):

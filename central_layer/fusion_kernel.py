@@ -1,9 +1,10 @@
 """Compiled (numba) kernels of cross-node association and planar fusion, on 2x2 blocks.
 
-The same mathematics as the numpy in `association.py` (`mahalanobis_cost`, `inv2`, the
-information-form cluster update of `cluster_rows_reference`) and `fusion.py` (`_floor_cov`),
-operation for operation, and the per-cluster sums and selections of `fusion.fuse_frames` (their
-numpy forms are the references of tests/test_cl_fusion_kernel.py). Arrays (float64 unless
+The same mathematics as the numpy in `association.py` (`mahalanobis_cost`), in the
+specification tests/reference/fusion_kernel_spec.py (`inv2`, the information-form cluster update
+of `cluster_rows`) and in `fusion.py` (`_floor_cov`), operation for operation, and the
+per-cluster sums and selections of `fusion.fuse_frames` (their numpy forms are the references of
+tests/test_cl_fusion_kernel.py). Arrays (float64 unless
 said, C-contiguous); n detections (rows), N clusters:
 
     pos (n, 2), cov (n, 2, 2)      planar position estimates and their covariances

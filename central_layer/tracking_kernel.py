@@ -1,7 +1,7 @@
 """Compiled (numba) kernels of the IMM-EKF's per-step numerics, on batched track arrays.
 
-The same mathematics as the numpy reference in `imm.py` (`predict_batch_reference`,
-`update_batch_reference`, `combine_batch_reference`, `transition_matrix`) and `ekf.py`
+The same mathematics as the numpy specification tests/reference/tracking_kernel_spec.py
+(`predict_batch`, `update_batch`, `combine_batch`, `transition_matrix`) and `ekf.py`
 (`cvtr_step_and_jacobian`, `damped_step`, `process_noise`, `update_batch`), operation for
 operation, track by track and model by model in compiled code; and the tracker's yaw gate of its
 (track, detection) pairs (`yaw_gate`). K tracks sharing one model set of M models; arrays (all
@@ -20,7 +20,7 @@ pays compilation once per installation, then a cache load). The helpers without 
 compiled as part of the kernels that call them.
 
 Numerical constants (the small-turn threshold, probability floors, the Taylor order of expm) are
-arguments, passed by `imm.py` from the reference's own constants, so the compiled cache can never
+arguments, passed by `imm.py` from its own constants, so the compiled cache can never
 hold a stale copy of them.
 """
 
@@ -75,7 +75,7 @@ def _matmul(A, B, out):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _expm_small(A, order, E):  # pragma: no cover - compiled
-    """E (M, M) = expm(A (M, M)) by scaling and squaring of the Taylor series (`imm._expm_small`).
+    """E (M, M) = expm(A (M, M)) by scaling and squaring of the Taylor series (the specification's `_expm_small`).
 
     expm(A) = (sum_{k<=n} (A / 2^s)^k / k!)^(2^s), n = order, with s such that ||A||_1 / 2^s <= 1/2
     (||A||_1 the largest column sum of |A|).
@@ -115,7 +115,7 @@ def _expm_small(A, order, E):  # pragma: no cover - compiled
 
 @njit(f"void({_F8_2}, float64, int64, {_F8_2})", cache=True)
 def transition_matrix(rates, dt, order, Pi):  # pragma: no cover - compiled
-    """Pi (M, M) = expm(Lam |dt|) for the rate matrix rates (M, M) (`imm.transition_matrix`).
+    """Pi (M, M) = expm(Lam |dt|) for the rate matrix rates (M, M) (the specification's `transition_matrix`).
 
     Two models in closed form: a = Lam_01, b = Lam_10, s = a + b, e = exp(-s |dt|),
     Pi = [[b + a e, a - a e], [b - b e, a + b e]] / s  (Pi = I if s <= 0);
@@ -154,7 +154,7 @@ def _argmax(w):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _combine_one(xs, Ps, w, x, P, d):  # pragma: no cover - compiled
-    """One track's IMM combination (`imm.combine`): xs (M, 5), Ps (M, 5, 5), w (M,) (sum 1) -> x (5,), P (5, 5)
+    """One track's IMM combination (the specification's `combine`): xs (M, 5), Ps (M, 5, 5), w (M,) (sum 1) -> x (5,), P (5, 5)
     (d (5,) scratch).
 
     x = ref + sum_i w_i wrap(x_i - ref) on the yaw (ref: the yaw of the heaviest model, result
@@ -302,7 +302,7 @@ def _process_noise(c, s, dt, sa, sw, sl, Q):  # pragma: no cover - compiled
       f"{_F8_3}, {_F8_4}, {_F8_2}, {_F8_2}, {_F8_3})", cache=True)
 def imm_predict(xs, Ps, mu, dt, rates, noise, small_turn, c_floor, expm_order,
                 out_xs, out_Ps, out_c, out_x, out_P):  # pragma: no cover - compiled
-    """Mix, predict every model by dt, combine (`imm.predict_batch_reference` + `combine_batch_reference`).
+    """Mix, predict every model by dt, combine (the specification's `predict_batch` + `combine_batch`).
 
     xs (K, M, 5), Ps (K, M, 5, 5), mu (K, M), rates (M, M), noise (M, 4) ->
     out_xs (K, M, 5), out_Ps (K, M, 5, 5), out_c (K, M) predicted model probabilities,
@@ -382,20 +382,36 @@ def _inv3_sym(S, Si):  # pragma: no cover - compiled
     return det
 
 
+# Scratch layout of `_update_track`: one float64 array of UPDATE_SCRATCH_SIZE entries, allocated
+# once per kernel call and reused for every track and model; each block is (offset, length) and
+# is viewed in the shape given (row-major). NX = 5 state entries [x, y, yaw, v, omega], NZ = 3
+# measured ones [x, y, yaw] (H = [I_3 0]).
+NX, NZ = 5, 3
+SC_NU, SC_NU_LEN = 0, NZ                           # nu = z - H x, the innovation (NZ,)
+SC_S, SC_S_LEN = SC_NU + SC_NU_LEN, NZ * NZ        # S = H P H^T + R (NZ, NZ)
+SC_SI, SC_SI_LEN = SC_S + SC_S_LEN, NZ * NZ        # S^-1 (NZ, NZ)
+SC_K, SC_K_LEN = SC_SI + SC_SI_LEN, NX * NZ        # the gain K = P H^T S^-1 (NX, NZ)
+SC_IKH, SC_IKH_LEN = SC_K + SC_K_LEN, NX * NX      # I - K H (NX, NX)
+SC_KR, SC_KR_LEN = SC_IKH + SC_IKH_LEN, NX * NZ    # K R (NX, NZ)
+UPDATE_SCRATCH_SIZE = SC_KR + SC_KR_LEN            # 76
+# after the model loop, `_combine_one`'s difference vector d (NX,) reuses the front of the array
+SC_COMBINE_D, SC_COMBINE_D_LEN = 0, NX
+
+
 @njit(cache=True)
 def _update_track(xs, Ps, c, z, R, mu_floor, out_xs, out_Ps, out_mu, out_x, out_P, out_nis,
                   sc):  # pragma: no cover - compiled
     """One track's IMM update (see `imm_update`): xs (M, 5), Ps (M, 5, 5), c (M,), z (M, 3) per model,
     R (3, 3) -> out_xs (M, 5), out_Ps (M, 5, 5), out_mu (M,), out_x (5,), out_P (5, 5), out_nis (M,);
-    sc (>= 76,) scratch."""
+    sc (>= UPDATE_SCRATCH_SIZE,) scratch (its layout: the SC_* blocks above)."""
     M = c.shape[0]
-    nu = sc[0:3]
-    S = sc[3:12].reshape((3, 3))
-    Si = sc[12:21].reshape((3, 3))
-    G = sc[21:36].reshape((5, 3))  # the gain K
-    IKH = sc[36:61].reshape((5, 5))
-    GR = sc[61:76].reshape((5, 3))
-    T = np.empty((5, 5))
+    nu = sc[SC_NU:SC_NU + SC_NU_LEN]
+    S = sc[SC_S:SC_S + SC_S_LEN].reshape((NZ, NZ))
+    Si = sc[SC_SI:SC_SI + SC_SI_LEN].reshape((NZ, NZ))
+    G = sc[SC_K:SC_K + SC_K_LEN].reshape((NX, NZ))  # the gain K
+    IKH = sc[SC_IKH:SC_IKH + SC_IKH_LEN].reshape((NX, NX))
+    GR = sc[SC_KR:SC_KR + SC_KR_LEN].reshape((NX, NZ))
+    T = np.empty((NX, NX))
     logl = np.empty(M)
     for j in range(M):
         x = xs[j]
@@ -465,7 +481,7 @@ def _update_track(xs, Ps, c, z, R, mu_floor, out_xs, out_Ps, out_mu, out_x, out_
         s2 += out_mu[j]
     for j in range(M):
         out_mu[j] = out_mu[j] / s2
-    _combine_one(out_xs, out_Ps, out_mu, out_x, out_P, sc[0:5])
+    _combine_one(out_xs, out_Ps, out_mu, out_x, out_P, sc[SC_COMBINE_D:SC_COMBINE_D + SC_COMBINE_D_LEN])
 
 
 @njit(f"void({_F8_3}, {_F8_4}, {_F8_2}, {_F8_3}, {_F8_3}, float64, "
@@ -473,7 +489,7 @@ def _update_track(xs, Ps, c, z, R, mu_floor, out_xs, out_Ps, out_mu, out_x, out_
 def imm_update(xs, Ps, c, z, R, mu_floor, out_xs, out_Ps, out_mu, out_x, out_P,
                out_nis):  # pragma: no cover - compiled
     """EKF update of every model with [x, y, yaw] measurements, model probabilities, combination
-    (`imm.update_batch_reference` + `combine_batch_reference`).
+    (the specification's `update_batch` + `combine_batch`).
 
     xs (K, M, 5), Ps (K, M, 5, 5), c (K, M) predicted model probabilities, z (K, M, 3) per model
     (a position-only row: the model's own yaw and R_yaw huge), R (K, 3, 3) ->
@@ -486,7 +502,7 @@ def imm_update(xs, Ps, c, z, R, mu_floor, out_xs, out_Ps, out_mu, out_x, out_P,
         mu_j ~ c_j exp(l_j - max_k l_k),  normalised, floored at mu_floor, normalised again;
     then (x, P) = combine(x+, P+, mu).
     """
-    sc = np.empty(76)
+    sc = np.empty(UPDATE_SCRATCH_SIZE)
     for k in range(c.shape[0]):
         _update_track(xs[k], Ps[k], c[k], z[k], R[k], mu_floor, out_xs[k], out_Ps[k], out_mu[k],
                       out_x[k], out_P[k], out_nis[k], sc)
@@ -505,7 +521,7 @@ def imm_update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, 
     Outputs as `imm_update`.
     """
     K, M = c.shape
-    sc = np.empty(76)
+    sc = np.empty(UPDATE_SCRATCH_SIZE)
     z = np.empty((M, 3))
     R = np.zeros((3, 3))
     for k in range(K):
@@ -524,7 +540,7 @@ def imm_update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, 
 
 @njit(f"void({_F8_3}, {_F8_4}, {_F8_2}, {_F8_2}, {_F8_3})", cache=True)
 def imm_combine(xs, Ps, mu, out_x, out_P):  # pragma: no cover - compiled
-    """The IMM output of K tracks (`imm.combine_batch_reference`): xs (K, M, 5), Ps (K, M, 5, 5),
+    """The IMM output of K tracks (the specification's `combine_batch`): xs (K, M, 5), Ps (K, M, 5, 5),
     mu (K, M) -> out_x (K, 5), out_P (K, 5, 5) (see `_combine_one`)."""
     d = np.empty(5)
     for k in range(mu.shape[0]):

@@ -29,55 +29,13 @@ import numpy as np
 from numba import njit
 
 
-def backproject(px: np.ndarray, z: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Undistorted pixels (..., 2) at heights z (...) -> (points (..., 3), J (..., 3, 3), ok (...)).
-
-    J[..., :, k] is the derivative of (x, y, z) w.r.t. (u, v, z)[k]. ok is False
-    where the ray is parallel to the plane or the point lies behind the camera;
-    there the outputs are finite fill (0, identity).
-    """
-    px = np.asarray(px, dtype=float)
-    z = np.asarray(z, dtype=float)
-    u, v = px[..., 0], px[..., 1]
-    h = H
-    a11 = h[0, 0] - u * h[2, 0]
-    a12 = h[0, 1] - u * h[2, 1]
-    a21 = h[1, 0] - v * h[2, 0]
-    a22 = h[1, 1] - v * h[2, 1]
-    w3 = h[2, 2] * z + h[2, 3]
-    b1 = u * w3 - (h[0, 2] * z + h[0, 3])
-    b2 = v * w3 - (h[1, 2] * z + h[1, 3])
-    det = a11 * a22 - a12 * a21
-    good_det = np.abs(det) > 1e-9 * (np.abs(a11 * a22) + np.abs(a12 * a21) + 1e-300)
-    inv = 1.0 / np.where(good_det, det, 1.0)
-    x = (b1 * a22 - a12 * b2) * inv
-    y = (a11 * b2 - a21 * b1) * inv
-    w = h[2, 0] * x + h[2, 1] * y + w3
-    ok = good_det & (w > 1e-6) & np.isfinite(x) & np.isfinite(y)
-    # A^-1 = [[a22, -a12], [-a21, a11]] / det
-    gz1 = u * h[2, 2] - h[0, 2]
-    gz2 = v * h[2, 2] - h[1, 2]
-    J = np.zeros(px.shape[:-1] + (3, 3))
-    J[..., 0, 0] = a22 * w * inv
-    J[..., 1, 0] = -a21 * w * inv
-    J[..., 0, 1] = -a12 * w * inv
-    J[..., 1, 1] = a11 * w * inv
-    J[..., 0, 2] = (a22 * gz1 - a12 * gz2) * inv
-    J[..., 1, 2] = (-a21 * gz1 + a11 * gz2) * inv
-    J[..., 2, 2] = 1.0
-    pts = np.stack([x, y, np.broadcast_to(z, x.shape)], -1)
-    pts = np.where(ok[..., None], pts, 0.0)
-    J = np.where(ok[..., None, None], J, np.eye(3))
-    return pts, J, ok
-
-
 def backproject_gaussians(
     px: np.ndarray, z_mean: np.ndarray, sigma_px: np.ndarray, z_sd: np.ndarray, H: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-joint Gaussians (mean (..., 3), cov (..., 3, 3), ok (...)) from pixels (..., 2),
-    height priors z_mean / z_sd (...) and pixel sigmas (...) (eqs. 1-6; `backproject` and
-    Sigma = J diag(s^2, s^2, s_z^2) J^T, point by point in compiled code: the numpy form spent
-    ~60 array calls on ~170 points)."""
+    height priors z_mean / z_sd (...) and pixel sigmas (...) (eqs. 1-6, point by point in compiled
+    code: the numpy form, tests/reference/backproject_spec.py, spent ~60 array calls on ~170 points);
+    where not ok (the ray parallel to the plane or the point behind the camera): mean 0, cov I."""
     px = np.asarray(px, dtype=float)
     shape = px.shape[:-1]
     b = lambda a: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), shape)).reshape(-1)  # noqa: E731
@@ -89,7 +47,7 @@ def backproject_gaussians(
 @njit(cache=True, error_model="numpy")
 def _backproject_gaussians(px, z, s, zs, H):  # pragma: no cover - compiled
     """Eqs. (2)-(6) for N points: px (N, 2), z, s, zs (N,), H (3, 4) -> (pts (N, 3), cov (N, 3, 3),
-    ok (N,)); where not ok: pts 0, cov I (as `backproject`)."""
+    ok (N,)); where not ok: pts 0, cov I."""
     n = px.shape[0]
     pts = np.zeros((n, 3))
     cov = np.zeros((n, 3, 3))

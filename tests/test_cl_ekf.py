@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from central_layer import ekf, imm
+from tests.reference import tracking_kernel_spec as imm_spec
 
 
 def _fd_jacobian(x, dt, h=1e-6):
@@ -100,15 +101,15 @@ def test_imm_transition_matrix_and_probabilities():
     from scipy.linalg import expm
 
     R = np.array([[-0.3, 0.3], [1.0, -1.0]])
-    assert np.allclose(imm.transition_matrix(R, 0.37), expm(R * 0.37))
+    assert np.allclose(imm_spec.transition_matrix(R, 0.37), expm(R * 0.37))
     # a measurement far off the steady model's prediction shifts probability to the manoeuvre model
     noises = [ekf.ProcessNoise(0.05, 0.05, 0.01), ekf.ProcessNoise(2.0, 2.0, 0.3)]
     xs = np.array([[0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
     Ps = np.array([np.diag([0.01, 0.01, 0.01, 0.01, 0.01])] * 2)
     mu = np.array([0.9, 0.1])
-    xs, Ps, c = imm.predict(xs, Ps, mu, 0.1, noises, R)
-    _, _, mu_far, _ = imm.update(xs, Ps, c, np.array([0.1, 0.5, 0.0]), np.diag([0.01, 0.01, 0.05]))
-    _, _, mu_near, _ = imm.update(xs, Ps, c, np.array([0.1, 0.0, 0.0]), np.diag([0.01, 0.01, 0.05]))
+    xs, Ps, c = imm_spec.predict(xs, Ps, mu, 0.1, noises, R)
+    _, _, mu_far, _ = imm_spec.update(xs, Ps, c, np.array([0.1, 0.5, 0.0]), np.diag([0.01, 0.01, 0.05]))
+    _, _, mu_near, _ = imm_spec.update(xs, Ps, c, np.array([0.1, 0.0, 0.0]), np.diag([0.01, 0.01, 0.05]))
     assert mu_far[1] > c[1] > mu_near[1]
     assert mu_far[1] > 2 * mu_near[1]
 
@@ -150,7 +151,7 @@ def test_three_model_transition_matrix_matches_expm():
 
     R = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
     for T in (0.0, 0.01, 0.1, 0.37, 3.0, 40.0):
-        Pi = imm.transition_matrix(R, T)
+        Pi = imm_spec.transition_matrix(R, T)
         assert np.allclose(Pi, expm(R * T), atol=1e-12)
         assert np.allclose(Pi.sum(axis=1), 1.0)
 
@@ -176,168 +177,7 @@ def test_batched_imm_predict_and_update_equal_the_per_track_forms():
     Rz = np.broadcast_to(np.diag([0.05**2, 0.05**2, 0.15**2]), (K, 3, 3))
     xu, Pu, mu_u = imm.update_batch(xb, Pb, cb, z, Rz)
     for k in range(K):
-        x1, P1, c1 = imm.predict(xs[k], Ps[k], mu[k], 0.1, noises, R)
+        x1, P1, c1 = imm_spec.predict(xs[k], Ps[k], mu[k], 0.1, noises, R)
         assert np.allclose(xb[k], x1) and np.allclose(Pb[k], P1) and np.allclose(cb[k], c1)
-        x2, P2, mu2, _ = imm.update(x1, P1, c1, z[k], Rz[k])
+        x2, P2, mu2, _ = imm_spec.update(x1, P1, c1, z[k], Rz[k])
         assert np.allclose(xu[k], x2) and np.allclose(Pu[k], P2) and np.allclose(mu_u[k], mu2)
-
-
-# ------------------------------------------------------------------ compiled kernels vs numpy reference
-# (tracking_kernel.py, used by the tracker; the numpy forms in imm.py / ekf.py are the specification)
-from central_layer import tracking_kernel  # noqa: E402
-
-_PEOPLE_NOISES = [
-    ekf.ProcessNoise(0.15, 0.2, 0.02),
-    ekf.ProcessNoise(1.5, 2.0, 0.3),
-    ekf.ProcessNoise(0.15, 0.2, 0.02, speed_tau_s=0.2),  # the stopping model
-]
-_PEOPLE_RATES = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
-_ROBOT_NOISES = [ekf.ProcessNoise(0.3, 0.3, 0.05), ekf.ProcessNoise(1.2, 1.2, 0.2)]
-_ROBOT_RATES = np.array([[-0.3, 0.3], [1.0, -1.0]])
-_TOL = 1e-9
-
-
-def _random_batch(rng, K, M, dt):
-    """K tracks x M models with the hard cases in it: omega = 0, 1e-9 and just either side of the
-    small-turn threshold, headings spread across the +-pi wrap, fast turns, standing people."""
-    xs = np.column_stack([
-        rng.normal(0, 3, (K * M, 2)), rng.uniform(-np.pi, np.pi, K * M), rng.uniform(-1.8, 1.8, K * M),
-        rng.normal(0, 0.6, K * M),
-    ]).reshape(K, M, 5)
-    T = max(abs(dt), 1e-3)
-    small = ekf._SMALL_TURN / T
-    xs[0, :, 4] = 0.0
-    xs[1, :, 4] = 1e-9
-    xs[2, :, 4] = small * (1 - 1e-6) * np.array([1, -1, 1][:M])
-    xs[3, :, 4] = small * (1 + 1e-6) * np.array([-1, 1, 1][:M])
-    xs[4, :, 2] = np.array([np.pi - 0.01, -np.pi + 0.01, np.pi][:M])  # models on both sides of the wrap
-    xs[5, :, 2] = np.array([np.pi, -np.pi + 1e-12, np.pi - 1e-12][:M])
-    xs[6, :, 3] = 0.0  # standing
-    xs[7, :, 4] = 2.5  # fast turn
-    A = rng.normal(size=(K, M, 5, 5)) * 0.15
-    Ps = A @ np.swapaxes(A, -1, -2) + 0.01 * np.eye(5)
-    mu = rng.dirichlet(np.ones(M), K)
-    mu[8] = 1.0 / M  # a newborn's uniform probabilities
-    mu[9] = np.array([1 - 1e-4 * (M - 1)] + [1e-4] * (M - 1))  # one model dominant at the floor
-    return xs, Ps, mu
-
-
-def _assert_states_close(a, b, tol=_TOL):
-    """States (..., 5): yaw compared as a wrapped difference; all entries to tol relative to their scale."""
-    d = a - b
-    d[..., 2] = ekf.wrap_angle(d[..., 2])
-    scale = np.maximum(1.0, np.abs(b))
-    assert np.all(np.abs(d) <= tol * scale), float(np.max(np.abs(d) / scale))
-
-
-def _assert_close(a, b, tol=_TOL):
-    scale = np.maximum(1.0, np.abs(b).max())
-    assert np.max(np.abs(a - b)) <= tol * scale, float(np.max(np.abs(a - b)) / scale)
-
-
-@pytest.mark.parametrize("rates", [_PEOPLE_RATES, _ROBOT_RATES, np.zeros((2, 2)), np.array([[-5.0, 5.0], [2.0, -2.0]])])
-def test_kernel_transition_matrix_matches_reference(rates):
-    Pi = np.empty_like(rates)
-    for dt in (0.0, 0.01, -0.1, 0.37, 3.0, 40.0):
-        tracking_kernel.transition_matrix(rates, dt, imm._EXPM_ORDER, Pi)
-        assert np.allclose(Pi, imm.transition_matrix(rates, dt), rtol=0, atol=1e-12)
-        assert np.allclose(Pi.sum(axis=1), 1.0)
-
-
-def test_kernel_wrap_angle_matches_reference():
-    a = np.concatenate([[np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, 7.0, -7.0, 1e3, -1e3, np.pi + 1e-12],
-                        np.random.default_rng(0).uniform(-20, 20, 200)])
-    w = np.array([tracking_kernel.wrap_angle(float(v)) for v in a])
-    assert np.all(w > -np.pi) and np.all(w <= np.pi)
-    assert np.allclose(w, ekf.wrap_angle(a), rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize("model_set", ["people", "robot"])
-@pytest.mark.parametrize("dt", [0.1, 0.033, -0.07, 0.0, 0.6, 4.0])
-def test_kernel_predict_matches_reference(model_set, dt):
-    noises, rates = (_PEOPLE_NOISES, _PEOPLE_RATES) if model_set == "people" else (_ROBOT_NOISES, _ROBOT_RATES)
-    M = len(noises)
-    rng = np.random.default_rng(int(1000 * abs(dt)) + M)
-    xs, Ps, mu = _random_batch(rng, 12, M, dt)
-    x_ref, P_ref, c_ref = imm.predict_batch_reference(xs, Ps, mu, dt, noises, rates)
-    X_ref, PP_ref = imm.combine_batch_reference(x_ref, P_ref, c_ref)
-    x1, P1, c1, X, PP = imm.predict_combined(xs, Ps, mu, dt, imm.ModelSet.of(noises, rates))
-    _assert_states_close(x1, x_ref)
-    _assert_close(P1, P_ref)
-    _assert_close(c1, c_ref)
-    _assert_states_close(X, X_ref)
-    _assert_close(PP, PP_ref)
-    assert np.all((X[:, 2] > -np.pi) & (X[:, 2] <= np.pi)) and np.all((x1[..., 2] > -np.pi) & (x1[..., 2] <= np.pi))
-    if model_set == "people" and dt > 0:
-        # the stopping model really decays the speed of its (mixed) state: v' = v e^{-dt/tau}
-        assert np.any(np.abs(x1[:, 2, 3]) < np.abs(x1[:, 0, 3]) - 1e-6)
-    # the wrapper of the general API agrees too
-    xb, Pb, cb = imm.predict_batch(xs, Ps, mu, dt, noises, rates)
-    assert np.array_equal(xb, x1) and np.array_equal(Pb, P1) and np.array_equal(cb, c1)
-
-
-def _measurements(rng, xs, no_yaw):
-    """[x, y, yaw] measurements near model 0 of each track (yaw innovations across the wrap),
-    per model (K, M, 3); rows no_yaw: position only (each model's own yaw, R_yaw = 1e8)."""
-    K, M = xs.shape[:2]
-    z = np.column_stack([xs[:, 0, :2] + rng.normal(0, 0.15, (K, 2)), ekf.wrap_angle(xs[:, 0, 2] + rng.normal(0, 0.4, K))])
-    z[4, 2] = -xs[4, 0, 2]  # near +-pi on the other side of the wrap
-    zj = np.repeat(z[:, None, :], M, axis=1)
-    zj[no_yaw, :, 2] = xs[no_yaw, :, 2]
-    L = rng.normal(size=(K, 2, 2)) * 0.05
-    R = np.zeros((K, 3, 3))
-    R[:, :2, :2] = L @ np.swapaxes(L, -1, -2) + 0.03**2 * np.eye(2)
-    R[:, 2, 2] = np.where(no_yaw, 1.0e8, rng.uniform(0.08, 1.0, K) ** 2)
-    return z, zj, R
-
-
-@pytest.mark.parametrize("model_set", ["people", "robot"])
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_kernel_update_matches_reference(model_set, seed):
-    noises, rates = (_PEOPLE_NOISES, _PEOPLE_RATES) if model_set == "people" else (_ROBOT_NOISES, _ROBOT_RATES)
-    M = len(noises)
-    rng = np.random.default_rng(10 + seed)
-    xs0, Ps0, mu0 = _random_batch(rng, 12, M, 0.1)
-    xs, Ps, c = imm.predict_batch_reference(xs0, Ps0, mu0, 0.1, noises, rates)
-    no_yaw = rng.random(12) < 0.4
-    no_yaw[5] = True
-    z, zj, R = _measurements(rng, xs, no_yaw)
-    x_ref, P_ref, mu_ref = imm.update_batch_reference(xs, Ps, c, zj, R)
-    X_ref, PP_ref = imm.combine_batch_reference(x_ref, P_ref, mu_ref)
-    nis_ref = ekf.update_batch(xs.reshape(-1, 5), Ps.reshape(-1, 5, 5), zj.reshape(-1, 3),
-                               np.repeat(R, M, axis=0))[4].reshape(12, M)
-    x1, P1, mu1, X, PP, nis = imm.update_combined(xs, Ps, c, zj, R)
-    _assert_states_close(x1, x_ref)
-    _assert_close(P1, P_ref)
-    _assert_close(mu1, mu_ref)
-    _assert_close(nis, nis_ref)
-    _assert_states_close(X, X_ref)
-    _assert_close(PP, PP_ref)
-    assert np.all(mu1 >= imm._MU_FLOOR / (1 + M * imm._MU_FLOOR) - 1e-15) and np.allclose(mu1.sum(axis=1), 1.0)
-    # position-only rows are (up to the 1e-8 information of R_yaw = 1e8) the m = 2 update of [x, y]
-    for k in np.flatnonzero(no_yaw):
-        for j in range(M):
-            r = ekf.update(xs[k, j], Ps[k, j], z[k, :2], R[k, :2, :2])
-            assert np.allclose(x1[k, j], r.x, atol=1e-6) and np.allclose(P1[k, j], r.P, atol=1e-6)
-    # the tracker's form: the same measurements gathered from a detection set
-    D = 15
-    perm = rng.permutation(D)[:12]
-    pos, pos_cov, yaw, yaw_var = rng.normal(size=(D, 2)), np.tile(np.eye(2), (D, 1, 1)), rng.normal(size=D), np.ones(D)
-    pos[perm], pos_cov[perm], yaw[perm], yaw_var[perm] = z[:, :2], R[:, :2, :2], z[:, 2], np.where(no_yaw, 1.0, R[:, 2, 2])
-    out = imm.update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, perm, ~no_yaw, 1.0e8)
-    for a, b in zip(out, (x1, P1, mu1, X, PP, nis)):
-        assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
-
-
-def test_kernel_combine_matches_reference():
-    rng = np.random.default_rng(5)
-    for M in (2, 3):
-        xs, Ps, mu = _random_batch(rng, 12, M, 0.1)
-        X, PP = imm.combine_batch(xs, Ps, mu)
-        X_ref, PP_ref = imm.combine_batch_reference(xs, Ps, mu)
-        _assert_states_close(X, X_ref)
-        _assert_close(PP, PP_ref)
-        for k in range(12):  # and the single-track form
-            x1, P1 = imm.combine(xs[k], Ps[k], mu[k])
-            _assert_states_close(X[k], x1)
-            _assert_close(PP[k], P1)

@@ -1,4 +1,5 @@
-"""The compiled association / fusion kernels (`central_layer.fusion_kernel`) against numpy references."""
+"""The compiled association / fusion kernels (`central_layer.fusion_kernel`) against numpy references
+(the cross-node clustering against its specification: tests/test_kernel_specs.py)."""
 
 import numpy as np
 import pytest
@@ -7,19 +8,15 @@ from scipy.optimize import linear_sum_assignment
 from central_layer import fusion_kernel as K
 from central_layer.association import (
     _BIG,
-    cluster_across_nodes,
     cluster_rows,
-    cluster_rows_reference,
     gated_assignment,
     gated_costs,
     mahalanobis_cost,
 )
 from central_layer.fusion import _floor_cov
-
-
-def _covs(rng, n, scale=0.05):
-    A = rng.normal(size=(n, 2, 2)) * scale
-    return A @ np.swapaxes(A, 1, 2) + 0.2 * scale**2 * np.eye(2)
+from tests.fusion_cases import covs as _covs
+from tests.fusion_cases import crowded_scene
+from tests.fusion_cases import scene as _scene
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -52,44 +49,6 @@ def test_gated_assignment_keeps_exactly_the_admissible_optimal_pairs(seed):
     assert a.pairs.tolist() == np.stack([r[ok], c[ok]], 1).tolist()
     assert a.unmatched_rows.tolist() == sorted(set(range(N)) - set(r[ok].tolist()))
     assert a.unmatched_cols.tolist() == sorted(set(range(M)) - set(c[ok].tolist()))
-
-
-def _scene(rng, n_nodes=4, n_obj=8):
-    """n_nodes noisy views of n_obj objects of two classes (each node misses some, adds clutter)."""
-    truth = rng.uniform(0, 6, (n_obj, 2))
-    cls_t = rng.integers(0, 2, n_obj)
-    pos, cov, cls, sizes = [], [], [], []
-    for _ in range(n_nodes):
-        seen = np.flatnonzero(rng.random(n_obj) < 0.8)
-        clutter = rng.integers(0, 2)
-        p = np.concatenate([truth[seen] + rng.normal(0, 0.05, (seen.size, 2)), rng.uniform(0, 6, (clutter, 2))])
-        pos.append(p)
-        cov.append(_covs(rng, p.shape[0]))
-        cls.append(np.concatenate([cls_t[seen], rng.integers(0, 2, clutter)]))
-        sizes.append(p.shape[0])
-    return pos, cov, cls, np.concatenate([[0], np.cumsum(sizes)])
-
-
-@pytest.mark.parametrize("seed", range(8))
-def test_compiled_clustering_equals_the_numpy_reference(seed):
-    rng = np.random.default_rng(seed)
-    pos, cov, cls, offs = _scene(rng, n_nodes=int(rng.integers(1, 5)))
-    if seed == 3:  # a node with no detections in the middle
-        pos[0], cov[0], cls[0] = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, int)
-        offs = np.concatenate([[0], np.cumsum([p.shape[0] for p in pos])])
-    args = np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), offs
-    got = cluster_rows(*args, gate_chi2=13.8, gate_m=0.8)
-    ref = cluster_rows_reference(*args, gate_chi2=13.8, gate_m=0.8)
-    assert np.array_equal(got.cid, ref.cid) and np.array_equal(got.cls, ref.cls)
-    assert (got.cid >= 0).all() and got.n == ref.n
-    np.testing.assert_allclose(got.position, ref.position, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(got.cov, ref.cov, rtol=1e-12, atol=1e-15)
-    # the list form: every detection once, at most one per node per cluster, classes agree
-    cl = cluster_across_nodes(pos, cov, cls, gate_chi2=13.8, gate_m=0.8)
-    assert sorted(m for c in cl for m in c) == sorted((k, i) for k in range(len(pos)) for i in range(pos[k].shape[0]))
-    for c in cl:
-        assert len({k for k, _ in c}) == len(c)
-        assert len({int(cls[k][i]) for k, i in c}) == 1
 
 
 def test_detection_rows_floor_the_covariances():
@@ -296,25 +255,19 @@ def test_skeleton_poses_equal_the_hip_midpoint_and_the_edge_yaw():
     assert var[1] == np.pi**2 and yaw[1] == 0.0
 
 
-def test_crowded_clustering_takes_the_assignment_and_equals_the_reference(monkeypatch):
+def test_crowded_clustering_takes_the_assignment(monkeypatch):
     """Objects closer than the gate: competing pairs go back to `linear_sum_assignment` (the kernel
-    merges only nodes with disjoint admissible pairs); the result still equals the reference."""
+    merges only nodes with disjoint admissible pairs; these scenes are cases of the clustering's
+    spec pair in tests/test_kernel_specs.py)."""
     import central_layer.association as assoc
 
     calls = []
     lsa = assoc.linear_sum_assignment
     monkeypatch.setattr(assoc, "linear_sum_assignment", lambda c: calls.append(c.shape) or lsa(c))
     for seed in range(6):
-        rng = np.random.default_rng(100 + seed)
-        truth = rng.uniform(0, 0.6, (6, 2))
-        pos = [truth + rng.normal(0, 0.05, truth.shape) for _ in range(4)]
-        cov = [_covs(rng, 6, scale=0.1) for _ in range(4)]
-        cls = [np.zeros(6, int)] * 4
-        args = np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), np.arange(0, 25, 6)
+        args = crowded_scene(np.random.default_rng(100 + seed))
         got = cluster_rows(*args, gate_chi2=13.8, gate_m=0.8)
-        ref = cluster_rows_reference(*args, gate_chi2=13.8, gate_m=0.8)
-        assert np.array_equal(got.cid, ref.cid)
-        np.testing.assert_allclose(got.position, ref.position, rtol=1e-12, atol=1e-12)
+        assert (got.cid >= 0).all()
     assert calls  # the assignment was needed
 
 

@@ -245,17 +245,19 @@ def test_stopping_person_is_not_extrapolated_through():
     assert r[:, 1].mean() <= 0.065
 
 
-def _use_numpy_reference_imm(monkeypatch):
-    """Make the tracker run the numpy reference of the IMM (imm.*_reference) instead of the compiled kernels."""
+def _use_imm_spec(monkeypatch):
+    """Make the tracker run the IMM's numpy specification (tests/reference/tracking_kernel_spec.py)
+    instead of the compiled kernels."""
     from central_layer import ekf, imm
+    from tests.reference import tracking_kernel_spec as spec
 
     calls = []
 
     def predict_combined(xs, Ps, mu, dt, models):
         calls.append("predict")
         noises = [ekf.ProcessNoise(*row) for row in models.noise]
-        x1, P1, c = imm.predict_batch_reference(xs, Ps, mu, dt, noises, models.rates)
-        return (x1, P1, c, *imm.combine_batch_reference(x1, P1, c))
+        x1, P1, c = spec.predict_batch(xs, Ps, mu, dt, noises, models.rates)
+        return (x1, P1, c, *spec.combine_batch(x1, P1, c))
 
     def update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, no_yaw_var):
         calls.append("update")
@@ -266,12 +268,12 @@ def _use_numpy_reference_imm(monkeypatch):
         R = np.zeros((K, 3, 3))
         R[:, :2, :2] = pos_cov[rows]
         R[:, 2, 2] = np.where(use_yaw, yaw_var[rows], no_yaw_var)
-        x1, P1, mu = imm.update_batch_reference(xs, Ps, c, z, R)
-        return (x1, P1, mu, *imm.combine_batch_reference(x1, P1, mu), None)
+        x1, P1, mu = spec.update_batch(xs, Ps, c, z, R)
+        return (x1, P1, mu, *spec.combine_batch(x1, P1, mu), None)
 
     monkeypatch.setattr(imm, "predict_combined", predict_combined)
     monkeypatch.setattr(imm, "update_detections", update_detections)
-    monkeypatch.setattr(imm, "combine_batch", imm.combine_batch_reference)
+    monkeypatch.setattr(imm, "combine_batch", spec.combine_batch)
     return calls
 
 
@@ -292,16 +294,16 @@ def _people_and_robot_frames():
     return out
 
 
-def test_compiled_tracker_equals_numpy_reference(monkeypatch):
-    """The tracker on the compiled IMM kernels gives the numpy reference's tracks to 1e-9
+def test_compiled_tracker_equals_the_imm_spec(monkeypatch):
+    """The tracker on the compiled IMM kernels gives the numpy specification's tracks to 1e-9
     (people with the stopping model, the robot's 2-model IMM, out-of-order re-filtering, publish extrapolation)."""
     frames = _people_and_robot_frames()
     cfg = TrackerConfig(estimate_clock_offsets=False)
     fast = _run(frames, 6.5, cfg)
     with monkeypatch.context() as m:
-        calls = _use_numpy_reference_imm(m)
+        calls = _use_imm_spec(m)
         ref = _run(frames, 6.5, cfg)
-        assert "predict" in calls and "update" in calls  # the reference really ran
+        assert "predict" in calls and "update" in calls  # the specification really ran
         ref_out = [ref.tracks_at(t) for t in (6.0, 6.2, 5.9)]
     assert fast.counters == ref.counters and fast.counters["refilters"] > 0
     for t, b in zip((6.0, 6.2, 5.9), ref_out):

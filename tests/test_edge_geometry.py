@@ -1,12 +1,14 @@
-"""Camera model, undistortion, back-projection (paper eqs. 1-6)."""
+"""Camera model, undistortion, back-projection (paper eqs. 1-6; the Jacobian and round trip of its
+numpy specification, which the compiled kernel equals: tests/test_kernel_specs.py)."""
 
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from edge_node.backproject import backproject, backproject_gaussians, project
+from edge_node.backproject import backproject_gaussians, project
 from edge_node.camera import CameraGeometry
 from schemas.config.sensors import CameraConfig, NodeConfig
+from tests.reference.backproject_spec import backproject
 
 
 def _cam(**kw):
@@ -94,22 +96,3 @@ def test_config_errors_name_the_problem():
         CameraConfig(**{**_cam().model_dump(), "focal": 3})
     with pytest.raises(ValidationError, match="must start with 'isn2/'"):
         NodeConfig(id="isn2", cameras=[_cam()])
-
-
-def test_compiled_gaussians_equal_backproject_and_J_diag_JT():
-    """backproject_gaussians (compiled, point by point) against the numpy eqs. 1-6 of
-    `backproject`, including points that are not ok (behind the camera)."""
-    cam = CameraGeometry(_cam(pitch_deg=20.0))
-    rng = np.random.default_rng(3)
-    px = np.stack([rng.uniform(0, 1280, (6, 17)), rng.uniform(0, 720, (6, 17))], -1)
-    z = rng.uniform(0.0, 1.8, (6, 17))
-    s = rng.uniform(2.0, 6.0, (6, 1))
-    zs = rng.uniform(0.02, 0.1, (6, 17))
-    mean, cov, ok = backproject_gaussians(px, z, s, zs, cam.H)
-    pts, J, ok_ref = backproject(px, z, cam.H)
-    assert ok_ref.any() and not ok_ref.all()
-    np.testing.assert_array_equal(ok, ok_ref)
-    np.testing.assert_allclose(mean, pts, rtol=1e-12, atol=1e-12)
-    d = np.stack([np.broadcast_to(s, z.shape) ** 2, np.broadcast_to(s, z.shape) ** 2, zs**2], -1)
-    ref = np.where(ok[..., None, None], J @ (d[..., :, None] * np.swapaxes(J, -1, -2)), np.eye(3))
-    np.testing.assert_allclose(cov, ref, rtol=1e-10, atol=1e-12)

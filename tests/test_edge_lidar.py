@@ -83,23 +83,3 @@ def test_association_by_projection_and_constraints_on_the_right_people():
         err_lidar = np.abs(mean[p, [5, 6, 11, 12], 0] - frame.joints[p, [5, 6, 11, 12], 0]).mean()
         assert err_lidar < 0.5 * err_init
     assert np.all(np.linalg.eigvalsh(cov[valid]) > 0)
-
-
-def test_pair_graph_components_equal_single_linkage():
-    """The KD-tree + union-find clustering gives exactly scipy's single-linkage partition cut at
-    D_ij = 1, with range-scaled spacing too."""
-    from edge_node.lidar.cluster import _components, single_linkage_labels
-
-    rng = np.random.default_rng(4)
-    for trial in range(12):
-        n = int(rng.integers(2, 300))
-        # blobs plus scattered points
-        centres = rng.uniform(0, 8, (4, 2))
-        xy = np.concatenate([centres[rng.integers(4, size=n // 2)] + rng.normal(0, 0.1, (n // 2, 2)),
-                             rng.uniform(0, 8, (n - n // 2, 2))])
-        step = [0.002, 0.007, 0.03][trial % 3]  # the last makes the range term dominate far away
-        a = _components(xy, np.array([0.0, 0.0, 3.0]), step, 0.22, 2.5)
-        b = single_linkage_labels(xy, np.array([0.0, 0.0, 3.0]), step, 0.22, 2.5)
-        part = lambda lab: {tuple(np.flatnonzero(lab == k)) for k in np.unique(lab)}  # noqa: E731
-        assert part(a) == part(b)
-        assert a[0] == 0 and np.all(np.diff(np.maximum.accumulate(a)) <= 1)  # numbered by first point

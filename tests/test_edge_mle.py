@@ -14,49 +14,8 @@ from edge_node.pose.anthropometry import (
 )
 from edge_node.pose.yaw import torso_yaw, yaw_map
 from schemas.config.sensors import CameraConfig
-
-
-def _camera(rng, yaw_deg):
-    return CameraConfig(id="n/c", resolution=(1280, 720), fx=537.0, fy=537.0, cx=640.0, cy=360.0,
-                        position=(0.0, 0.0, 3.0), yaw_deg=yaw_deg, pitch_deg=float(rng.uniform(30, 50)))
-
-
-def _instance(rng, n_views=1, drop=0.1, lidar=False):
-    """One person: truth joints, its views' Gaussians and the refine_poses arguments."""
-    stature = rng.uniform(1.55, 1.95)
-    shape = stride_templates()[rng.integers(3)]
-    yaw = rng.uniform(-np.pi, np.pi)
-    pos = np.array([rng.uniform(2.0, 6.5), rng.uniform(-1.5, 1.5)])
-    c, s = np.cos(yaw), np.sin(yaw)
-    body = stature * shape
-    truth = np.stack([c * body[:, 0] - s * body[:, 1] + pos[0], s * body[:, 0] + c * body[:, 1] + pos[1], body[:, 2]], -1)
-    truth += rng.normal(0, 0.01, truth.shape)
-    zm, zs = joint_height_prior(np.array([stature]), 0.04)
-    means, covs, valids = [], [], []
-    for v in range(n_views):
-        cam = _camera(rng, np.degrees(np.arctan2(pos[1], pos[0])) + rng.uniform(-15, 15) + 40 * v)
-        px, _ = project(truth, cam.H())
-        sig = 1.5 + 0.02 * 250
-        px = px + rng.normal(0, sig, px.shape)
-        m, cv, ok = backproject_gaussians(px, zm[0] + rng.normal(0, zs[0]), np.full(17, sig), zs[0], cam.H())
-        ok &= rng.random(17) >= drop
-        means.append(m)
-        covs.append(cv)
-        valids.append(ok)
-    vm, vc, vv = np.array(means), np.array(covs), np.array(valids)
-    vp = np.zeros(n_views, np.int64)
-    lm = lc = lv = None
-    if lidar:
-        lv = np.zeros((1, 17), bool)
-        lv[0, [5, 6, 11, 12]] = True
-        lm = (truth + rng.normal(0, 0.04, truth.shape))[None]
-        lc = np.broadcast_to(np.diag([0.05**2, 0.2**2, 0.5**2]), (1, 17, 3, 3)).copy()
-    bl = bone_lengths_from_stature(np.array([stature]))
-    bs = bone_sigma(bl, 0.05, 0.015)
-    init = mle.initial_pose(vm, vc, vv, vp, 1, lm, lc, lv, stature=np.array([stature]))
-    args = dict(view_mean=vm, view_cov=vc, view_valid=vv, view_person=vp, n_persons=1, lidar_mean=lm,
-                lidar_cov=lc, lidar_valid=lv, bone_lengths=bl, bone_sigma=bs, init=init)
-    return truth, args
+from tests.pose_cases import instance as _instance
+from tests.pose_cases import projection_cases as _projection_cases
 
 
 def _problem(args):
@@ -144,23 +103,6 @@ def test_torso_yaw_of_a_rotated_template():
     np.testing.assert_allclose(var2, np.pi**2)
 
 
-def test_compiled_solver_equals_the_numpy_reference():
-    """The block-sparse compiled kernel runs the reference's damped Newton step for step:
-    same iterations, same optimum, same Laplace covariance (to rounding)."""
-    rng = np.random.default_rng(11)
-    insts = [_instance(rng, n_views=1 + k % 3, drop=0.1 + 0.2 * (k % 3), lidar=k % 2 == 0) for k in range(12)]
-    for _, args in insts:
-        fast = mle.refine_poses(**args)
-        ref = mle.refine_poses(**args, method="numpy")
-        np.testing.assert_array_equal(fast.iterations, ref.iterations)
-        np.testing.assert_array_equal(fast.converged, ref.converged)
-        np.testing.assert_allclose(fast.joints, ref.joints, atol=1e-9)
-        np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-12)
-        np.testing.assert_allclose(fast.covariance, ref.covariance, atol=1e-9 * np.abs(ref.covariance).max())
-    with pytest.raises(ValueError, match="method"):
-        mle.refine_poses(**insts[0][1], method="dense")
-
-
 def test_block_cholesky_solves_the_damped_newton_system():
     """mle_kernel.factor / solve on eq. 7's Hessian equal a dense solve, and a Hessian that is
     not positive definite is reported as such."""
@@ -209,18 +151,6 @@ def test_elimination_structure_has_fill_only_where_needed():
     assert set(S["joint_at"][:5]) == set(range(5))
 
 
-def test_compiled_start_equals_the_numpy_reference():
-    rng = np.random.default_rng(8)
-    for k in range(6):
-        _, args = _instance(rng, n_views=1 + k % 2, drop=0.2, lidar=k % 2 == 0)
-        kw = {a: args[a] for a in ("view_mean", "view_cov", "view_valid", "view_person", "n_persons", "lidar_mean",
-                                   "lidar_cov", "lidar_valid")}
-        for st in (None, np.array([1.75])):
-            fast = mle.initial_pose(**kw, stature=st)
-            ref = mle.initial_pose(**kw, stature=st, method="numpy")
-            np.testing.assert_allclose(fast, ref, atol=1e-12)
-
-
 def test_lidar_sets_of_several_nodes_sum_like_their_merged_gaussian():
     """refine_poses with several LiDAR sets per person (lidar_person) minimises the same function
     (up to a constant) as with their exact merge (`combine_gaussians`)."""
@@ -246,59 +176,19 @@ def test_lidar_sets_of_several_nodes_sum_like_their_merged_gaussian():
     assert not np.allclose(a.joints, mle.refine_poses(**args).joints, atol=1e-3)  # the LiDAR terms count
 
 
-def test_compiled_person_centres_equal_the_numpy_reference():
-    rng = np.random.default_rng(12)
-    _, a1 = _instance(rng, n_views=2, drop=0.3)
-    _, a2 = _instance(rng, n_views=1, drop=0.0)
-    vm = np.concatenate([a1["view_mean"]] + [a2["view_mean"]] * 3)  # views 0, 1: person 0; 2, 3, 4: persons 1-3
-    vc = np.concatenate([a1["view_cov"]] + [a2["view_cov"]] * 3)
-    vv = np.concatenate([a1["view_valid"]] + [a2["view_valid"]] * 3)
-    vv[3, mle._CENTER_JOINTS] = False  # person 2: no torso or leg joint, falls back to the others
-    vv[4] = False  # person 3: nothing observed
-    q = mle.quadratic_data(vm, vc, vv, np.array([0, 0, 1, 2, 3]), 4, None, None, None)
-    fast, ref = mle.person_centers(q), mle._person_centers_reference(q)
-    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
-    assert np.all(np.isfinite(fast)) and np.array_equal(fast[3], [0.0, 0.0])
-
-
-def _projection_cases(rng):
-    """refine_poses arguments of 1-3 people, some stopped early from a compressed start (their exact
-    Hessian at the result is not positive definite: the covariance takes the guarded one)."""
-    cases = []
-    for k in range(10):
-        insts = [_instance(rng, n_views=1 + (k + i) % 2, drop=0.1 + 0.25 * ((k + i) % 3), lidar=(k + i) % 2 == 0)[1]
-                 for i in range(1 + k % 3)]
-        cat = {a: np.concatenate([s[a] for s in insts]) for a in ("view_mean", "view_cov", "view_valid",
-                                                                  "bone_lengths", "bone_sigma", "init")}
-        p = len(insts)
-        kw = dict(max_iter=50)
-        if k % 2:  # compressed start, one step
-            c = cat["init"].mean(axis=1, keepdims=True)
-            cat["init"] = c + 0.3 * (cat["init"] - c) + rng.normal(0, 0.05, cat["init"].shape)
-            kw = dict(max_iter=1)
-        vp = np.concatenate([np.full(s["view_mean"].shape[0], i) for i, s in enumerate(insts)])
-        args = dict(view_mean=cat["view_mean"], view_cov=cat["view_cov"], view_valid=cat["view_valid"],
-                    view_person=vp, n_persons=p, lidar_mean=None, lidar_cov=None, lidar_valid=None,
-                    bone_lengths=cat["bone_lengths"], bone_sigma=cat["bone_sigma"], init=cat["init"], **kw)
-        G = rng.normal(size=(p, 1 + k % 4, 51))
-        cases.append((args, G))
-    return cases
-
-
 def test_projected_covariance_equals_the_projection_of_the_full_one():
     """refine_poses(cov_map=G) returns G Cov G^T (P, r, r) of the full Laplace covariance Cov, in the
-    compiled kernel (r block solves) and in the numpy reference (to rounding), guarded Hessians included."""
+    compiled kernel (r block solves), guarded Hessians included (the numpy specification:
+    tests/test_kernel_specs.py)."""
     rng = np.random.default_rng(13)
     guarded = 0
     for args, G in _projection_cases(rng):
         full = mle.refine_poses(**args)
         proj = mle.refine_poses(**args, cov_map=G)
-        ref = mle.refine_poses(**args, cov_map=G, method="numpy")
         want = G @ full.covariance @ np.swapaxes(G, 1, 2)
-        assert proj.covariance.shape == want.shape == ref.covariance.shape
+        assert proj.covariance.shape == want.shape
         np.testing.assert_array_equal(proj.joints, full.joints)
         np.testing.assert_allclose(proj.covariance, want, rtol=0, atol=1e-10 * np.abs(want).max())
-        np.testing.assert_allclose(ref.covariance, want, rtol=0, atol=1e-9 * np.abs(want).max())
         np.testing.assert_array_equal(proj.covariance, np.swapaxes(proj.covariance, 1, 2))
         p = args["n_persons"]
         q = mle.quadratic_data(args["view_mean"], args["view_cov"], args["view_valid"], args["view_person"], p,

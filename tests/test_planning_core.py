@@ -11,10 +11,11 @@ from schemas.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.metrics import clearance_series, collision_count, path_irregularity, run_metrics
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
-from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField, convexified_cost
+from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.reference import Route
 from schemas.config.planning import MPCConfig, OSQPSettings, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
+from tests.reference import qp_kernel_spec as qp_spec
 
 L_F = L_R = 1.2
 
@@ -130,7 +131,7 @@ def test_convexified_hessian_is_psd():
     pts = rng.normal(size=(20, 18, 2))
     jac = rng.normal(size=(20, 18, 2, 3))
     hum = np.concatenate([rng.normal(size=(20, 6, 2)), rng.uniform(-3, 3, (20, 6, 1))], -1)
-    _, _, H = convexified_cost(f, pts, jac, hum, 30.0)
+    _, _, H = qp_spec.convexified_cost(f, pts, jac, hum, 30.0)
     assert np.linalg.eigvalsh(H).min() > -1e-9
 
 

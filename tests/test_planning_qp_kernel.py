@@ -1,57 +1,31 @@
-"""The MPC's compiled QP-build kernels equal their numpy references; the real-time OSQP budget."""
+"""The MPC's compiled QP-build kernels (their equality to the numpy specification:
+tests/test_kernel_specs.py); the real-time OSQP budget."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from schemas import kinematics as kin
 from central_layer.planning import qp_kernel
 from schemas.geometry import HallwayGeometry, footprint_border_points
-from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF, SocialMPC, human_clearance_rows_reference
+from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF, SocialMPC
 from central_layer.planning.prediction import predict_cvtr
-from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField, convexified_cost
+from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.reference import Route
 from schemas.config.planning import MPCConfig, OSQPSettings, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
-
-L_F = L_R = 1.2
-
-
-def test_linearised_rollout_equals_numpy_rollout_and_jacobians():
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        x0 = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-np.pi, np.pi)])
-        u = np.column_stack([rng.uniform(-0.7, 0.7, (20, 2)), rng.uniform(-1.6, 1.6, (20, 2))])  # past +-pi/2: clipped
-        xbar, A, B = np.empty((21, 3)), np.empty((20, 3, 3)), np.empty((20, 3, 4))
-        qp_kernel.linearised_rollout(x0, u, L_F, L_R, 0.1, kin.STEER_EPS, xbar, A, B)
-        ref = kin.rollout(x0, u, L_F, L_R, 0.1)
-        _, A_ref, B_ref = kin.linearise(ref[:-1], u, L_F, L_R, 0.1)
-        np.testing.assert_allclose(xbar, ref, rtol=0, atol=1e-11)
-        np.testing.assert_allclose(A, A_ref, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(B, B_ref, rtol=1e-9, atol=1e-9)
-
-
-def _footprint_jacobian(xs, body):
-    c, s = np.cos(xs[:, 2])[:, None], np.sin(xs[:, 2])[:, None]
-    bx, by = body[:, 0], body[:, 1]
-    pts = np.stack([xs[:, 0:1] + c * bx - s * by, xs[:, 1:2] + s * bx + c * by], -1)
-    jac = np.zeros(pts.shape[:2] + (2, 3))
-    jac[..., 0, 0] = jac[..., 1, 1] = 1.0
-    jac[..., 0, 2] = -(s * bx + c * by)
-    jac[..., 1, 2] = c * bx - s * by
-    return pts, jac
+from tests.reference import qp_kernel_spec as spec
 
 
 @pytest.mark.parametrize("field", [PersonalSpaceField(1.0, 0.5, 4.0), SymmetricField(0.9)], ids=["ps", "symmetric"])
-def test_field_kernel_equals_convexified_cost_and_skips_only_far_humans(field):
+def test_field_kernel_skips_only_far_humans(field):
+    """Humans beyond the cutoff from the whole horizon are left out of J1 (the kernel equals its
+    spec, which leaves them out too: tests/test_kernel_specs.py); what they would add is below the
+    cutoff's ~1e-3 of the weight."""
     rng = np.random.default_rng(1)
     body = footprint_border_points(2.6, 1.0, 0.4)
-    if isinstance(field, PersonalSpaceField):
-        kind, params = qp_kernel.FIELD_ASYMMETRIC, np.array([field.s_xx, field.s_yy, field.k])
-    else:
-        kind, params = qp_kernel.FIELD_SYMMETRIC, np.array([field.sigma, 0.0, 0.0])
-    cutoff = 5.0
+    kind, params = spec.field_kind(field)
+    cutoff, skipped = 5.0, 0
     for _ in range(10):
         K, H = 20, int(rng.integers(1, 12))
         xs = np.column_stack([np.cumsum(rng.uniform(0, 0.08, K)), rng.normal(0, 0.1, K), rng.normal(0, 0.2, K)])
@@ -61,31 +35,27 @@ def test_field_kernel_equals_convexified_cost_and_skips_only_far_humans(field):
         grad, hess = np.empty((K, 3)), np.empty((K, 3, 3))
         qp_kernel.field_gauss_newton(xs, body, hp, kind, params, 15.0, cutoff, grad, hess)
         near = np.min(np.linalg.norm(hp[..., :2] - xs[:, None, :2], axis=-1), axis=0) <= cutoff
-        pts, jac = _footprint_jacobian(xs, body)
-        _, g_ref, H_ref = convexified_cost(field, pts, jac, hp[:, near], 15.0)
-        np.testing.assert_allclose(grad, g_ref, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(hess, H_ref, rtol=1e-9, atol=1e-12)
-        if not near.all():  # the far humans do contribute something, only below the cutoff's ~1e-3
-            _, g_all, _ = convexified_cost(field, pts, jac, hp, 15.0)
+        if not near.all():
+            skipped += 1
+            pts, jac = spec.footprint_jacobian(xs, body)
+            _, g_all, _ = spec.convexified_cost(field, pts, jac, hp, 15.0)
             assert np.abs(g_all - grad).max() < 1e-3 * 15.0
+    assert skipped
 
 
-def test_clearance_rows_kernel_equals_reference_inside_outside_and_few_humans():
+def test_clearance_rows_constrain_near_people_only():
+    """Near people get a row, people beyond the active range do not (the rows equal their spec:
+    tests/test_kernel_specs.py)."""
     rng = np.random.default_rng(2)
     ha, hw, need = 1.3, 0.5, 0.4
-    for H, Hc in ((0, 8), (3, 8), (8, 8), (14, 8), (5, 2)):
+    for H, Hc in ((3, 8), (8, 8), (14, 8), (5, 2)):
         K = 20
         xs = np.column_stack([rng.uniform(0, 3, K), rng.normal(0, 0.2, K), rng.uniform(-np.pi, np.pi, K)])
         hp = np.concatenate([xs[:, None, :2] + rng.uniform(-7, 7, (K, H, 2)), np.zeros((K, H, 1))], -1)
-        if H:
-            hp[:, 0, :2] = xs[:, :2] + 0.2 * rng.normal(size=(K, 2))  # one person inside the footprint
+        hp[:, 0, :2] = xs[:, :2] + 0.2 * rng.normal(size=(K, 2))  # one person inside the footprint
         vals, ub = np.empty((K, Hc, 3)), np.empty((K, Hc))
         qp_kernel.human_clearance_rows(xs, np.ascontiguousarray(hp), ha, hw, need, HUMAN_ACTIVE_RANGE_M, INF, vals, ub)
-        v_ref, ub_ref = human_clearance_rows_reference(xs, hp, ha, hw, need, Hc)
-        np.testing.assert_allclose(vals, v_ref, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(ub, ub_ref, rtol=1e-12, atol=1e-12)
-        if H:  # near people constrained, people beyond the active range not
-            assert (ub < INF).any() and (ub[:, :min(H, Hc)] == INF).any()
+        assert (ub < INF).any() and (ub[:, :min(H, Hc)] == INF).any()
 
 
 def _tight_case(max_iter):

@@ -19,6 +19,7 @@ from schemas.config.safety import SafetyConfig
 from schemas.errors import ConfigError
 from sim.crowds import FreeSpaceError, crowd_windows, free_space_override, parse_free_space
 from sim.ped_replay import PedestrianReplay, read_pedestrian_csv, tracks_window
+from tests.safety_cases import safety_instance
 
 ROBOT = RobotConfig()
 
@@ -229,27 +230,14 @@ def test_central_layer_gives_the_planner_each_persons_position_std():
     assert person_position_std(ts).shape == (0,)
 
 
-def test_compiled_check_matches_the_numpy_reference():
+def test_random_checks_reach_every_outcome():
+    """The random instances of the check's spec pair (tests/test_kernel_specs.py) reach all three
+    outcomes: unchanged, slowed and braking."""
     f = _filter()
     rng = np.random.default_rng(7)
     reasons = {}
     for _ in range(300):
-        pose = np.array([rng.uniform(0, 5), rng.uniform(-1, 1), rng.uniform(-3, 3)])
-        v = rng.uniform(-0.2, 0.7)
-        u_prev = np.array([v, v * rng.uniform(0.9, 1.1), *rng.uniform(-0.5, 0.5, 2)])
-        u = u_prev + rng.uniform(-0.1, 0.1, 4)
-        h = np.column_stack([pose[0] + rng.uniform(-5, 5, 6), pose[1] + rng.uniform(-4, 4, 6), rng.uniform(-3, 3, 6),
-                             rng.uniform(0, 1.8, 6), rng.uniform(-1.5, 1.5, 6)])
-        std = rng.uniform(0, 0.2, 6)
-        s = f.stop_input(u_prev)
-        cands = s[None] + f.alphas[:, None] * (u - s)[None]
-        near = f.reachable(pose, h, std)
-        unsafe, nearest, _ = f.unsafe_reference(pose, u_prev, cands, h[near], std[near])
-        ok = np.flatnonzero(~unsafe)
-        i = ok[0] if len(ok) else len(cands) - 1
+        pose, u_prev, u, h, std = safety_instance(rng)
         dec = f.check(pose, u_prev, u, h, std)
-        np.testing.assert_allclose(dec.u, cands[i], atol=1e-12)
-        if len(ok) and near.any():
-            assert dec.nearest_m == pytest.approx(nearest[i], abs=1e-9)
         reasons[dec.reason] = reasons.get(dec.reason, 0) + 1
     assert min(reasons.get(r, 0) for r in ("clear", "slowed", "brake")) >= 10, reasons

@@ -66,31 +66,3 @@ class SymmetricField:
         omega = np.exp(-0.5 * (dx * dx + dy * dy) * inv)
         grad = np.stack([-dx * inv * omega, -dy * inv * omega], -1)
         return omega, grad
-
-
-def convexified_cost(field, points: np.ndarray, jac: np.ndarray, humans: np.ndarray, weight: float,
-                     valid: np.ndarray | None = None):
-    """Value, gradient and Gauss-Newton Hessian of J1 w.r.t. each step's state.
-
-    J1_k = (w / M) sum_{h, j} Omega(q_j(x_k), human_{k,h}); with r = sqrt(Omega):
-    grad = (w/M) sum J_j^T grad_q Omega,  H = (w/M) sum G G^T / (2 Omega), G = J_j^T grad_q Omega
-    (the Gauss-Newton Hessian of (sqrt Omega)^2: PSD by construction, so the QP stays convex).
-
-    points ``(K, M, 2)``, jac ``(K, M, 2, 3)`` = dq_j/dx_k, humans ``(K, H, 3)``,
-    valid ``(H,)`` bool or None -> (cost ``(K,)``, grad ``(K, 3)``, hess ``(K, 3, 3)``).
-    """
-    K, M = points.shape[:2]
-    if humans.shape[1] == 0:
-        return np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3))
-    omega, g = field.value_grad(points, humans)            # (K,H,M), (K,H,M,2)
-    if valid is not None:
-        omega = omega * valid[None, :, None]
-        g = g * valid[None, :, None, None]
-    # G = J_j^T grad_q Omega, (K,H,M,3)
-    G = g[..., 0:1] * jac[:, None, :, 0, :] + g[..., 1:2] * jac[:, None, :, 1, :]
-    scale = weight / M
-    cost = scale * omega.sum((1, 2))
-    grad = scale * G.sum((1, 2))
-    Gw = (G / np.sqrt(2.0 * np.maximum(omega, 1e-300))[..., None]).reshape(K, -1, 3)
-    hess = scale * (Gw.transpose(0, 2, 1) @ Gw)
-    return cost, grad, hess

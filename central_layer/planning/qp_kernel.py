@@ -1,13 +1,14 @@
 """Compiled (numba) kernels of the MPC's per-step QP build: the nominal rollout with its
 Jacobians, the convexified human field J1 and the linearised human-clearance rows.
 
-The same mathematics as the numpy references, operation for operation, step by step:
+The same mathematics as the numpy specification tests/reference/qp_kernel_spec.py, operation
+for operation, step by step:
 
     linearised_rollout      `kinematics.rollout` + `kinematics.linearise` at the rolled-out states
-    field_gauss_newton      `ps_field.convexified_cost` of `PersonalSpaceField` / `SymmetricField`
+    field_gauss_newton      the Gauss-Newton convexified J1 of `PersonalSpaceField` / `SymmetricField`
                             on the footprint border points (humans far from the whole horizon skipped,
                             as `SocialMPC` does)
-    human_clearance_rows    `SocialMPC._human_rows_reference`
+    human_clearance_rows    the numpy of tests/reference/qp_kernel_spec.py
 
 Numba, not numpy: a 24-person step evaluates the field on 20 x 24 x 18 footprint points in ~30
 array calls of large temporaries, and the clearance rows are ~40 small array calls; compiled

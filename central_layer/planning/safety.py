@@ -32,7 +32,7 @@ within the manoeuvre and are not checked; the planner's command is checked first
 candidates only when it is unsafe.
 
 The check runs compiled (``safety_kernel.first_safe``, candidate by candidate, stopping at the
-first safe one); ``unsafe_reference`` is the same in numpy, for tests. Pure core: numpy in,
+first safe one; its numpy specification is tests/reference/safety_kernel_spec.py). Pure core: numpy in,
 dataclass out, time is not read.
 """
 
@@ -44,8 +44,6 @@ import numpy as np
 
 from schemas import kinematics as kin
 from central_layer.planning import safety_kernel
-from schemas.geometry import rect_point_distance
-from central_layer.planning.prediction import predict_cvtr
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 
@@ -176,31 +174,6 @@ class BrakingSafetyFilter:
                  + c.sigma_k * std + c.growth_mps * tmax + (np.abs(h[:, 3]) + self.robot.v_max) * tmax)
         dcg = np.linalg.norm(h[:, :2] - pose[:2], axis=1)
         return (dcg <= c.range_m) & (dcg <= reach)
-
-    def unsafe_reference(self, pose, u_prev, cands, humans, pos_std=None):
-        """Numpy reference of ``safety_kernel.first_safe``: (unsafe ``(C,)``, smallest clearance while
-        moving ``(C,)``, speeds ``(C, K+1)``) of every candidate ``(C, 4)`` (no people left out)."""
-        c = self.cfg
-        h = np.asarray(humans, float).reshape(-1, 5)
-        std = np.zeros(len(h)) if pos_std is None else np.asarray(pos_std, float).reshape(-1)
-        K1 = len(self.tau)
-        hp = np.concatenate([h[None, :, :3], predict_cvtr(h, K1 - 1, c.check_dt_s, c.max_omega)], 0)   # (K+1,H,3)
-        radius = (self.robot.human_radius_m + c.margin_m + c.sigma_k * std)[None, :] + c.growth_mps * self.tau[:, None]
-        return self._unsafe(np.asarray(pose, float), np.asarray(u_prev, float), np.asarray(cands, float).reshape(-1, 4),
-                            hp, radius)
-
-    def _unsafe(self, pose, u_prev, cands, hp, radius):
-        """(unsafe ``(C,)``, smallest clearance while moving ``(C,)`` (inf if none), speeds ``(C, K+1)``)
-        of candidates ``(C, 4)`` against people ``hp (K+1, H, 3)`` with disc radii ``(K+1, H)``."""
-        poses, v = self.braking_poses(pose, u_prev, cands)
-        C, K1, H = len(cands), len(self.tau), hp.shape[1]
-        dist = rect_point_distance(poses, self.robot.length_m, self.robot.width_m,
-                                   np.broadcast_to(hp[None, :, :, :2], (C, K1, H, 2)))   # (C,K+1,H)
-        clear = dist - radius[None]
-        moving = (v > _EPS_V)[:, :, None]
-        bad = moving & (clear < 0.0) & (dist < dist[:, :1, :] - _EPS_D)
-        nearest = np.where(moving, clear, np.inf).min(axis=(1, 2)) if H else np.full(C, np.inf)
-        return bad.any(axis=(1, 2)), nearest, v
 
     def _stop_time(self, v: np.ndarray) -> np.ndarray:
         """Time to standstill per candidate ``(C,)``: the grid time after the last moving sample."""

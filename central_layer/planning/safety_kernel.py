@@ -1,6 +1,6 @@
 """Compiled (numba) kernel of the braking-safe filter's check (`central_layer.planning.safety`).
 
-The same mathematics as the numpy reference ``BrakingSafetyFilter.unsafe_reference``, candidate
+The same mathematics as the numpy specification tests/reference/safety_kernel_spec.py, candidate
 by candidate, stopping at the first safe one: numpy needs ~70 small array calls per check
 (~0.5 ms), compiled loops a few tens of microseconds. Compiled eagerly with an explicit signature
 and cached on disk (`cache=True`): importing this module is the warm-up.

@@ -16,8 +16,8 @@ the best chain), so the clusters are computed as the connected components of
 that pair graph, in one compiled pass: candidate pairs from a grid of cell size
 s_max = max(base, factor * step * max r) (neighbouring cells only), D_ij <= 1
 per pair, union-find (a KD-tree pair list plus scipy.sparse.csgraph spent ~0.5
-ms on ~10^4 pairs); O(N log N + E) instead of the O(N^2) distance matrix. `single_linkage_labels`
-keeps the scipy linkage form as the reference (tests).
+ms on ~10^4 pairs); O(N log N + E) instead of the O(N^2) distance matrix. The scipy linkage
+form is its specification (tests/reference/cluster_spec.py).
 """
 
 from __future__ import annotations
@@ -25,9 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.cluster.hierarchy import fcluster, linkage
 from numba import njit
-from scipy.spatial.distance import pdist
 
 
 @dataclass(frozen=True)
@@ -147,13 +145,3 @@ def _grid_components(xy, r, s_max, base, k_range):  # pragma: no cover - compile
         else:
             labels[i] = labels[q]  # the root is the component's lowest point: labelled already
     return labels
-
-
-def single_linkage_labels(xy: np.ndarray, origin: np.ndarray, angular_step_rad: float, base_m: float,
-                          spacing_factor: float) -> np.ndarray:
-    """Reference for `_components`: scipy single linkage on D_ij (module docstring) cut at 1."""
-    n = xy.shape[0]
-    r = np.linalg.norm(xy - origin[:2], axis=1)
-    ii, jj = np.triu_indices(n, k=1)
-    d = pdist(xy) / np.maximum(base_m, spacing_factor * angular_step_rad * 0.5 * (r[ii] + r[jj]))
-    return fcluster(linkage(d, method="single"), t=1.0, criterion="distance") - 1

@@ -27,15 +27,13 @@ transverse curvature is clipped at 0 (per-term PSD projection, "projected
 Newton"), which with the positive definite data terms is always PD. Steps that
 do not lower the cost are rejected and the damping raised.
 
-Two implementations of the same algorithm (`refine_poses(method=...)`):
-"compiled" (default) runs it person by person in `mle_kernel` (numba), where
-the Hessian stays in its 3x3 block form (17 joint blocks + one block per bone)
-and each damped system is solved by a block Cholesky in a leaves-first
-elimination order with fill only inside the torso cycle (~2 kflop, not a dense
-51x51 factorisation); "numpy" (`_newton_reference`, for tests) is the dense
-batched version: the Hessian written with one np.put of its non-zero blocks,
-one LAPACK dposv per person, people that stop leave the batch. Both stop a
-person before evaluating a step whose predicted gain is <= tol x cost. No bone
+The solver runs person by person in `mle_kernel` (numba), where the Hessian
+stays in its 3x3 block form (17 joint blocks + one block per bone) and each
+damped system is solved by a block Cholesky in a leaves-first elimination order
+with fill only inside the torso cycle (~2 kflop, not a dense 51x51
+factorisation); it stops a person before evaluating a step whose predicted gain
+is <= tol x cost. Its numpy specification (the dense batched form, one LAPACK
+dposv per person) is tests/reference/mle_kernel_spec.py. No bone
 joins the face (joints 0-4) to the body, so the Laplace covariance inverts a
 (15, 15) and a (36, 36) block (the kernel: from the same block factor; a caller
 that needs only the covariance G Cov G^T of r linear functions G (r, 51) of the
@@ -56,7 +54,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
 from edge_node.pose import mle_kernel as _kernel
 from edge_node.pose import start_kernel as _start_kernel
@@ -325,7 +322,6 @@ def refine_poses(
     max_iter: int = 50,
     tol: float = 1e-9,
     unobserved_sigma: float = 0.5,
-    method: str = "compiled",
     lidar_person=None,
     cov_map=None,
 ) -> PoseRefinement:
@@ -338,8 +334,6 @@ def refine_poses(
     person lidar_person[i] (several nodes' LiDAR for one person).
     Stops per person when an accepted step lowers the cost by <= tol x cost, or when the
     model predicts less than that; `converged` is False for people that hit max_iter.
-    method: "compiled" (the block-sparse numba kernel, `mle_kernel`) or "numpy" (the dense
-    reference `_newton_reference`, same algorithm step for step).
     cov_map G (P, r, 51) or None: with it `covariance` is only the projected Laplace covariance
     G_p Cov_p G_p^T (P, r, r) (the compiled kernel then solves r systems instead of inverting
     the Hessian), e.g. the covariance of r linear functions of the joints.
@@ -349,8 +343,6 @@ def refine_poses(
         raise ValueError(f"n_persons must be >= 0, got {n_persons}")
     if max_iter < 1:
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
-    if method not in ("compiled", "numpy"):
-        raise ValueError(f"method must be 'compiled' or 'numpy', got {method!r}")
     init = _check("init", np.asarray(init, dtype=float), (p, NJ, 3))
     if cov_map is not None:
         cov_map = np.asarray(cov_map, dtype=float)
@@ -358,7 +350,7 @@ def refine_poses(
         cov_map = np.ascontiguousarray(_check("cov_map", cov_map, (p, r, 3 * NJ)))
     q = quadratic_data(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
                        lidar_person)
-    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, method, cov_map, True)
+    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, cov_map, True)
 
 
 def refine_poses_checked(
@@ -377,11 +369,11 @@ def refine_poses_checked(
         cov_map = np.ascontiguousarray(cov_map, dtype=float)
     q = _quadratic_sums(view_mean, view_cov, view_valid, view_person, p, lidar_mean, lidar_cov, lidar_valid,
                         lidar_person)
-    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, "compiled", cov_map, False)
+    return _solve(q, bone_lengths, bone_sigma, init, max_iter, tol, unobserved_sigma, cov_map, False)
 
 
 def _solve(q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, max_iter: int, tol: float,
-           unobserved_sigma: float, method: str, cov_map: np.ndarray | None, check: bool) -> PoseRefinement:
+           unobserved_sigma: float, cov_map: np.ndarray | None, check: bool) -> PoseRefinement:
     """The solve of `refine_poses` on the data sums q of P people, init (P, 17, 3), cov_map (P, r, 51)
     (C-contiguous) or None; check: whether to check the bone lengths and sigmas (`_Problem`)."""
     p = init.shape[0]
@@ -391,8 +383,6 @@ def _solve(q: QuadraticData, bone_lengths, bone_sigma, init: np.ndarray, max_ite
         return PoseRefinement(init.copy(), np.zeros((0, NJ), bool), z, np.zeros(0, int), np.zeros(0, bool),
                               np.zeros((0, r, r)))
     prob = _Problem(q, bone_lengths, bone_sigma, init, unobserved_sigma, check)
-    if method == "numpy":
-        return _newton_reference(prob, init.reshape(p, 3 * NJ).copy(), max_iter, tol, cov_map)
     return _newton_compiled(prob, init, max_iter, tol, cov_map)
 
 
@@ -409,7 +399,7 @@ def project_covariance(G: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float,
                      cov_map: np.ndarray | None = None) -> PoseRefinement:
-    """`_newton_reference`'s algorithm in the compiled block-sparse kernel (`mle_kernel.newton_batch`).
+    """The damped Newton of eq. 7 in the compiled block-sparse kernel (`mle_kernel.newton_batch`).
     init (P, 17, 3), cov_map (P, r, 51) (C-contiguous) or None (see `refine_poses`). Covariances
     the kernel could not factorise (not reachable with positive definite data terms) fall back
     to `_laplace_cov` (projected by `project_covariance`)."""
@@ -437,148 +427,6 @@ def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float
         cov[bad] = full if cov_map is None else project_covariance(cov_map[bad], full)
     return PoseRefinement(joints=x, valid=prob.observed.copy(), cost=cost, iterations=iters, converged=conv,
                           covariance=cov)
-
-
-def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float,
-                      cov_map: np.ndarray | None = None) -> PoseRefinement:
-    """Damped Newton batched over people (the numpy reference of the compiled kernel).
-    x (P, 51) start; cov_map (P, r, 51) or None: the full Laplace covariance, then projected
-    by `project_covariance` (see `refine_poses`).
-
-    Levenberg-Marquardt damping lambda diag(H), Nielsen's update of lambda from the gain
-    ratio rho = actual / predicted decrease. Far from the minimum the Hessian is the
-    PD-guarded one (compressed bones' negative curvature clipped); once a step gains less
-    than 1 % of the cost the exact Hessian is used (near a minimum it is positive definite
-    and restores quadratic convergence; where its Cholesky fails, the guarded one is taken
-    for that step). Costs and derivatives are evaluated for the people still iterating
-    at once (one vectorised call per iteration); a person that stops (converged or given
-    up) leaves the batch, so an iteration's cost follows the number of active people.
-    The 51x51 Cholesky solves (LAPACK dposv) and the scalar step control run per active
-    person (each person's iterates do not depend on the others: batched == one by one).
-
-    The predicted decrease of the step delta solving (H + lambda D) delta = -g, D = diag(H):
-        pred = -(g.delta + delta^T H delta / 2) = (-g.delta + lambda delta^T D delta) / 2.
-    """
-    p = prob.p
-    out_x = x.copy()
-    out_cost = np.zeros(p)
-    out_iters = np.zeros(p, dtype=np.int64)
-    out_conv = np.zeros(p, dtype=bool)
-    out_H = np.zeros((p, 3 * NJ, 3 * NJ))
-    out_hex = np.zeros(p, dtype=bool)  # out_H is the exact Hessian at out_x
-    # state of the active people, row k of x / g / H is person idx[k]
-    idx = list(range(p))
-    lam = [0.05] * p
-    nu = [2.0] * p
-    iters = [0] * p
-    exact = [False] * p
-    h_exact = [False] * p  # H[k] was evaluated with the exact Hessian
-    sub = prob
-    x = x.copy()
-    cost_a, g, H = sub.derivatives(x, False)
-    cost = cost_a.tolist()
-
-    def retire(stop: list[bool], conv: list[bool]):
-        """Write the people with stop[k] to the output, return the remaining state."""
-        nonlocal idx, lam, nu, iters, exact, h_exact, cost, sub, x, g, H
-        gone = [k for k in range(len(idx)) if stop[k]]
-        keep = [k for k in range(len(idx)) if not stop[k]]
-        gi = [idx[k] for k in gone]
-        out_x[gi], out_H[gi] = x[gone], H[gone]
-        for k, i in zip(gone, gi):
-            out_cost[i], out_iters[i], out_conv[i], out_hex[i] = cost[k], iters[k], conv[k], h_exact[k]
-        if keep:
-            ka = np.array(keep)
-            sub = sub.select(ka)
-            x, g, H = x[ka], g[ka], H[ka]
-        idx, lam, nu, iters, exact, h_exact, cost = (
-            [s_[k] for k in keep] for s_ in (idx, lam, nu, iters, exact, h_exact, cost))
-        return keep
-
-    for _ in range(max_iter):
-        na = len(idx)
-        if not na:
-            break
-        # damped systems (H + lambda diag(H)) delta = -g, one LAPACK Cholesky solve per person
-        lam_a = np.array(lam)
-        Hd = H.copy()
-        Hdiag = H.reshape(na, -1)[:, _FLAT_DIAG]
-        Hd.reshape(na, -1)[:, _FLAT_DIAG] *= (1.0 + lam_a)[:, None]
-        mg = -g
-        delta = np.empty_like(x)
-        okl = [True] * na
-        for k in range(na):
-            _, d, info = _dposv(Hd[k], mg[k], lower=1, overwrite_a=1, overwrite_b=0)
-            if info and exact[k]:  # exact Hessian not PD here: the guarded one for this step
-                Hk = sub.select(np.array([k])).derivatives(x[k : k + 1], False)[2][0]
-                if Hdiag.base is not None:
-                    Hdiag = Hdiag.copy()
-                Hdiag[k] = Hk.flat[_FLAT_DIAG]
-                Hk.flat[_FLAT_DIAG] *= 1.0 + lam[k]
-                _, d, info = _dposv(Hk, mg[k], lower=1)
-            if info:  # not reachable with PD data terms: no step, damp harder
-                okl[k] = False
-                d = 0.0
-            delta[k] = d
-            iters[k] += 1
-        pred = (0.5 * (lam_a * np.vecdot(Hdiag * delta, delta) + np.vecdot(mg, delta))).tolist()
-        # converged: the model predicts a gain <= tol x cost (the step is not worth an evaluation)
-        small = [okl[k] and pred[k] <= tol * max(abs(cost[k]), 1e-12) for k in range(na)]
-        if any(small):
-            keep = retire(small, small)
-            if not keep:
-                break
-            delta, pred = delta[np.array(keep)], [pred[k] for k in keep]
-            na = len(keep)
-        ex = all(exact) or (np.array(exact) if any(exact) else False)
-        c_new, g_new, H_new = sub.derivatives(x + delta, ex)
-        c_list = c_new.tolist()
-        ev_exact = list(exact)
-        acc, stop, conv = [], [], []
-        for k in range(na):
-            gain = cost[k] - c_list[k]
-            scale = max(abs(cost[k]), 1e-12)
-            done = c = False
-            if gain > 0:
-                rho = gain / max(pred[k], 1e-300)
-                lam[k] *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu[k] = 2.0
-                acc.append(k)
-                cost[k] = c_list[k]
-                h_exact[k] = ev_exact[k]
-                if gain <= tol * scale:
-                    done = c = True
-                elif gain < 0.01 * scale:
-                    exact[k] = True  # near the minimum: the exact Hessian from the next evaluation on
-            else:
-                lam[k] *= nu[k]
-                nu[k] *= 2.0
-                if pred[k] <= tol * scale or lam[k] > 1e12:
-                    done, c = True, pred[k] <= tol * scale
-            stop.append(done)
-            conv.append(c)
-        if len(acc) == na:
-            x += delta
-            g, H = g_new, H_new
-        elif acc:
-            a_ = np.array(acc)
-            x[a_] += delta[a_]
-            g[a_], H[a_] = g_new[a_], H_new[a_]
-        if any(stop):
-            retire(stop, conv)
-    if idx:  # max_iter reached
-        out_x[idx], out_H[idx] = x, H
-        for k, i in enumerate(idx):
-            out_cost[i], out_iters[i], out_hex[i] = cost[k], iters[k], h_exact[k]
-    cov = _laplace_cov(prob, out_x, out_H, out_hex)
-    return PoseRefinement(
-        joints=out_x.reshape(p, NJ, 3),
-        valid=prob.observed.copy(),
-        cost=out_cost,
-        iterations=out_iters,
-        converged=out_conv,
-        covariance=cov if cov_map is None else project_covariance(cov_map, cov),
-    )
 
 
 # The bones never join the face (joints 0-4) to the body (5-16): the Hessian is block
@@ -725,23 +573,6 @@ def person_centers(q: QuadraticData) -> np.ndarray:
                                         np.ascontiguousarray(q.observed), _CENTER_JOINTS64)
 
 
-def _person_centers_reference(q: QuadraticData) -> np.ndarray:
-    """numpy form of `person_centers` (the test reference)."""
-    A = q.A[:, _CENTER_JOINTS]
-    ok = q.observed[:, _CENTER_JOINTS]
-    Ai = np.where(ok[..., None, None], A, _EYE3)
-    m = np.matmul(_inv3(Ai), np.where(ok[..., None], q.b[:, _CENTER_JOINTS], 0.0)[..., None])[..., 0]
-    wgt = np.where(ok, A[..., 0, 0] + A[..., 1, 1], 0.0)
-    wsum = wgt.sum(axis=1)
-    cen = np.einsum("pj,pjk->pk", wgt, m[..., :2]) / np.maximum(wsum, 1e-300)[:, None]
-    # fall back to any observed joint
-    anyw = np.where(q.observed, q.A[..., 0, 0] + q.A[..., 1, 1], 0.0)
-    Aall = np.where(q.observed[..., None, None], q.A, _EYE3)
-    mall = np.matmul(_inv3(Aall), np.where(q.observed[..., None], q.b, 0.0)[..., None])[..., 0]
-    cen2 = np.einsum("pj,pjk->pk", anyw, mall[..., :2]) / np.maximum(anyw.sum(1), 1e-300)[:, None]
-    return np.where((wsum > 0)[:, None], cen, cen2)
-
-
 # (children, parents, bone index of each (child, parent)) processed in order: torso widths and
 # face first, then limbs outwards
 _LIMB_STEPS = tuple(
@@ -752,36 +583,6 @@ _LIMB_STEPS = tuple(
         (np.array([9, 10, 15, 16]), np.array([7, 8, 13, 14])),
     )
 )
-
-
-def _project_limbs(cand: np.ndarray, m: np.ndarray, axis: np.ndarray, obs: np.ndarray, stature: np.ndarray):
-    """Make the tree bones of start candidates (P, ..., 17, 3) their expected length by moving
-    each observed child joint (right shoulder / hip / eyes, then elbows / knees / ears, then
-    wrists / ankles) along its fused ray x = m + tau d to
-    the sphere |x - parent| = l (tau = -b +- sqrt(b^2 - c), b = d.(m - parent),
-    c = |m - parent|^2 - l^2; the root nearer the candidate's own tau, -b if none)."""
-    extra = cand.ndim - 3
-    shp = (cand.shape[0],) + (1,) * extra
-    out = cand.copy()
-    for child, parent, bidx in _LIMB_STEPS:
-        k = child.size
-        l = stature.reshape(shp + (1,)) * BONE_RATIO[bidx]  # (P, ..., k)
-        mc = m[:, child].reshape((m.shape[0],) + (1,) * extra + (k, 3))
-        dc = axis[:, child].reshape(mc.shape)
-        pp = out[..., parent, :]
-        rel = mc - pp
-        b = np.vecdot(dc, rel)
-        c = np.vecdot(rel, rel) - l * l
-        disc = b * b - c
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        tau_now = np.vecdot(out[..., child, :] - mc, dc)
-        t1, t2 = -b + sq, -b - sq
-        tau = np.where(np.abs(t1 - tau_now) < np.abs(t2 - tau_now), t1, t2)
-        tau = np.clip(tau, -1.0, 1.0)
-        moved = mc + tau[..., None] * dc
-        ok = obs[:, child].reshape(shp + (k,))
-        out[..., child, :] = np.where(ok[..., None], moved, out[..., child, :])
-    return out
 
 
 def initial_pose(
@@ -799,7 +600,6 @@ def initial_pose(
     bone_sigma_frac: float = 0.05,
     bone_sigma_min: float = 0.015,
     n_yaw: int = 8,
-    method: str = "compiled",
 ) -> np.ndarray:
     """Start (P, 17, 3) for `refine_poses`: the best of n_yaw x 3 body-shape candidates.
 
@@ -815,12 +615,9 @@ def initial_pose(
        the candidates choose the depth ordering (front/back, which leg is forward) that the
        local solver cannot change.
 
-    method: "compiled" (`start_kernel.best_candidates`, one candidate at a time) or "numpy"
-    (`_best_candidate_reference`, broadcasting over all candidates); the same arithmetic.
+    Steps 2-3 run compiled (`start_kernel.best_candidates`, one candidate at a time).
     """
     p = int(n_persons)
-    if method not in ("compiled", "numpy"):
-        raise ValueError(f"method must be 'compiled' or 'numpy', got {method!r}")
     view_mean = np.asarray(view_mean, dtype=float)
     view_cov = np.asarray(view_cov, dtype=float)
     view_valid = np.asarray(view_valid, dtype=bool)
@@ -851,7 +648,7 @@ def initial_pose(
     lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
     d = ray_axis(view_cov) if v else np.zeros((0, NJ, 3))  # (V, 17, 3)
     args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
-    return _best_candidate_reference(*args) if method == "numpy" else _best_candidate_compiled(*args)
+    return _best_candidate_compiled(*args)
 
 
 _TEMPLATES = np.ascontiguousarray(stride_templates())  # start body shapes (G, 17, 3), units of stature
@@ -869,59 +666,16 @@ def _yaws(n_yaw: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _best_candidate_compiled(cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, axis, obs, A, w,
                              n_yaw) -> np.ndarray:
-    """`_best_candidate_reference` in compiled code (`start_kernel.best_candidates`)."""
+    """Steps 2-3 of `initial_pose` in compiled code (`start_kernel.best_candidates`): cen (P, 2), st (P,),
+    view_* (V, ...), d (V, 17, 3) ray axes, wsum (P, 17) valid views per joint, lm / lv (P, 17, 3) /
+    (P, 17) LiDAR means used where no view saw the joint, m / axis (P, 17, 3) fused means and ray
+    axes, obs (P, 17), A (P, 17, 3, 3), w (P, B) bone weights -> start (P, 17, 3)."""
     cs, sn = _yaws(n_yaw)
     c = np.ascontiguousarray
     return _start_kernel.best_candidates(
         c(cen, dtype=float), c(st, dtype=float), _TEMPLATES, cs, sn, c(view_mean), c(d), c(view_valid),
         c(view_person), c(wsum, dtype=float), c(lm), c(lv), c(m), c(axis), c(obs), c(A), BONE_RATIO, _IA64, _IB64,
         c(w), _STEPS_CHILD, _STEPS_PARENT, _STEPS_BONE, _STEPS_PTR)
-
-
-def _best_candidate_reference(cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, axis, obs, A, w,
-                              n_yaw) -> np.ndarray:
-    """Steps 2-3 of `initial_pose` with numpy broadcasting over (P, Y, G, 17, 3) (the reference of
-    `start_kernel.best_candidates`). cen (P, 2), st (P,), view_* (V, ...), d (V, 17, 3) ray axes,
-    wsum (P, 17) valid views per joint, lm / lv (P, 17, 3) / (P, 17) LiDAR means used where no view
-    saw the joint, m / axis (P, 17, 3) fused means and ray axes, obs (P, 17), A (P, 17, 3, 3),
-    w (P, B) bone weights -> start (P, 17, 3)."""
-    p, v = m.shape[0], view_mean.shape[0]
-    seen = wsum > 0
-    wv = view_valid.astype(float)
-    onehot = np.zeros((p, v))
-    onehot[view_person, np.arange(v)] = 1.0
-    tmpl = _TEMPLATES  # (G, 17, 3)
-    cs, sn = _yaws(n_yaw)
-    off = np.stack(
-        [cs[:, None, None] * tmpl[None, :, :, 0] - sn[:, None, None] * tmpl[None, :, :, 1],
-         sn[:, None, None] * tmpl[None, :, :, 0] + cs[:, None, None] * tmpl[None, :, :, 1]],
-        -1,
-    )  # (Y, G, 17, 2)
-    target = cen[:, None, None, None, :] + st[:, None, None, None, None] * off[None]  # (P, Y, G, 17, 2)
-    tz = st[:, None, None, None] * tmpl[None, None, :, :, 2]  # (P, 1, G, 17)
-    cand = np.concatenate([target, np.broadcast_to(tz, target.shape[:-1])[..., None]], -1)
-    if v:
-        dxy = d[..., :2]
-        den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), 1e-6)
-        rel = view_mean[:, None, None, :, :2] - target[view_person]  # (V, Y, G, 17, 2)
-        tau = np.clip(-np.einsum("vygjk,vjk->vygj", rel, dxy) / den[:, None, None], -3.0, 3.0)
-        pt = view_mean[:, None, None] + tau[..., None] * d[:, None, None]  # (V, Y, G, 17, 3)
-        acc = (onehot @ (pt * wv[:, None, None, :, None]).reshape(v, -1)).reshape((p,) + pt.shape[1:])
-        avg = acc / np.maximum(wsum, 1e-300)[:, None, None, :, None]
-        cand = np.where(seen[:, None, None, :, None], avg, cand)
-    cand = np.where(lv[:, None, None, :, None], lm[:, None, None], cand)
-    cand = _project_limbs(cand, m, axis, obs, st)
-    # eq.-7 cost of every candidate
-    A = np.where(obs[..., None, None], A, 0.0)
-    e = cand - m[:, None, None]
-    data = np.sum(e * np.matmul(A[:, None, None], e[..., None])[..., 0], axis=(-1, -2))
-    bl = st[:, None] * BONE_RATIO[None]
-    dd = cand[..., _IA, :] - cand[..., _IB, :]
-    r = np.sqrt(np.sum(dd * dd, -1)) - bl[:, None, None]
-    total = data + np.einsum("pb,pygb->pyg", w, r * r)
-    best = np.argmin(total.reshape(p, -1), axis=1)
-    flat = cand.reshape(p, -1, NJ, 3)
-    return flat[np.arange(p), best].copy()
 
 
 def warmup() -> None:

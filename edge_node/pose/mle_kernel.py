@@ -1,6 +1,6 @@
 """Compiled (numba) damped-Newton kernel of the pose MLE (paper eq. 7), block-sparse.
 
-The same algorithm as the numpy reference `mle._newton_reference` (same damping, gain ratio,
+The same algorithm as its numpy specification (tests/reference/mle_kernel_spec.py: same damping, gain ratio,
 exact / guarded Hessian switch, stopping rules, Laplace covariance), person by person in
 compiled code. What makes it fast is the structure of the Hessian: per-joint 3x3 blocks on
 the diagonal and one 3x3 block per bone off it,
@@ -411,7 +411,7 @@ def _projected_covariance(Ld, Lo, joint_at, comp_ptr, col_ptr, ent_row, G, Z, y,
 def newton_batch(A2, m, k, l, w2, x0, max_iter, tol, ia, ib, joint_at, comp_ptr, col_ptr, ent_row,
                  upd_ptr, upd_a, upd_b, upd_t, bone_ent, G, project, out_x, out_cost, out_iters, out_conv,
                  out_cov, out_cov_ok):  # pragma: no cover - compiled
-    """Damped Newton for P people, one after the other (see `mle._newton_reference`, step for step).
+    """Damped Newton for P people, one after the other (step for step its numpy specification).
 
     A2 (P, 17, 3, 3) = 2 A, m (P, 17, 3), k (P,), l and w2 = 2 w (P, B), x0 (P, 17, 3) ->
     out_x (P, 17, 3), out_cost (P,), out_iters (P,), out_conv (P,), out_cov the Laplace

@@ -1,7 +1,7 @@
 """Compiled (numba) candidate search of the pose MLE's start (`mle.initial_pose`, step 2-3).
 
 For every person p, yaw psi_k and body shape g the candidate skeleton is built and scored
-exactly as `mle._best_candidate_reference` does with numpy broadcasting over
+exactly as its numpy specification (tests/reference/start_kernel_spec.py) does by broadcasting over
 (P, Y, G, 17, 3); here one candidate at a time, so nothing of size P x Y x G x 17 x 3 is
 materialised (numpy spent most of its time in reductions over the length-2/3 axes of those
 arrays).

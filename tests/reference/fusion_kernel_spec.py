@@ -1,0 +1,55 @@
+"""Numpy specification of `central_layer.fusion_kernel`'s cross-node clustering (`detection_rows`'
+information form, `gated_costs`, `merge_node`, driven by `association.cluster_rows`): the same
+node-by-node merge with array operations instead of the kernels. Test-only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from central_layer.association import Clusters, gated_assignment, mahalanobis_cost
+
+
+def inv2(C: np.ndarray) -> np.ndarray:
+    """Inverse of 2x2 matrices C (..., 2, 2): [[d, -b], [-c, a]] / (a d - b c)."""
+    a, b, c, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 0], C[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(C)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *,
+                 gate_chi2: float, gate_m: float) -> Clusters:
+    """`association.cluster_rows` in numpy: nodes merged one at a time, the node's detections
+    assigned to the clusters so far by `association.gated_assignment` on the costs
+    d^2 + log det S of `association.mahalanobis_cost` (gated by chi2, distance and class),
+    each cluster the information-weighted mean C = (sum C_i^-1)^-1, p = C sum C_i^-1 p_i."""
+    pos, cov, cls = np.asarray(pos, float), np.asarray(cov, float), np.asarray(cls)
+    n = pos.shape[0]
+    info = inv2(cov)
+    infop = np.einsum("nij,nj->ni", info, pos)
+    c_info, c_infop, c_cls = np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0, cls.dtype)
+    c_pos, c_cov = np.zeros((0, 2)), np.zeros((0, 2, 2))
+    cid = np.full(n, -1, np.int64)
+    for k in range(len(offs) - 1):
+        a, b = int(offs[k]), int(offs[k + 1])
+        if a == b:
+            continue
+        new = np.arange(b - a)
+        if c_cls.size:
+            d2, logdet = mahalanobis_cost(c_pos, c_cov, pos[a:b], cov[a:b])
+            dx = c_pos[:, None, :] - pos[None, a:b, :]
+            adm = (d2 <= gate_chi2) & (np.hypot(dx[..., 0], dx[..., 1]) <= gate_m) & (c_cls[:, None] == cls[None, a:b])
+            asg = gated_assignment(d2 + logdet, adm)
+            r, j, new = asg.pairs[:, 0], asg.pairs[:, 1], asg.unmatched_cols
+            cid[a + j] = r
+            c_info[r] += info[a + j]
+            c_infop[r] += infop[a + j]
+        cid[a + new] = c_cls.size + np.arange(new.size)
+        c_info = np.concatenate([c_info, info[a + new]])
+        c_infop = np.concatenate([c_infop, infop[a + new]])
+        c_cls = np.concatenate([c_cls, cls[a + new]])
+        c_cov = inv2(c_info)
+        c_pos = np.einsum("nij,nj->ni", c_cov, c_infop)
+    return Clusters(cid, c_pos, c_cov, c_cls)

@@ -1,0 +1,724 @@
+"""Every compiled (numba) kernel equals its numpy specification (tests/reference/*_spec.py).
+
+One table, `PAIRS`: per kernel, the function that runs the compiled kernel on a case, the one that
+runs its spec on the same case, the check of the two results, and the cases (ids and builders:
+random instances plus the edge cases each kernel special-cases). One test function runs every
+(pair, case); `test_every_check_rejects_a_perturbed_result` shows each check can fail.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from central_layer import ekf, imm, tracking_kernel
+from central_layer.association import cluster_across_nodes, cluster_rows
+from central_layer.planning import qp_kernel, safety_kernel
+from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF
+from central_layer.planning.prediction import predict_cvtr
+from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
+from central_layer.planning.safety import BrakingSafetyFilter
+from edge_node.backproject import backproject_gaussians
+from edge_node.camera import CameraGeometry
+from edge_node.lidar.cluster import _components
+from edge_node.pose import mle
+from schemas import kinematics as kin
+from schemas.config.planning import RobotConfig
+from schemas.config.safety import SafetyConfig
+from schemas.config.sensors import CameraConfig
+from schemas.geometry import footprint_border_points
+from tests.fusion_cases import crowded_scene, scene
+from tests.pose_cases import instance, projection_cases
+from tests.reference import (
+    backproject_spec,
+    cluster_spec,
+    fusion_kernel_spec,
+    mle_kernel_spec,
+    qp_kernel_spec,
+    safety_kernel_spec,
+    start_kernel_spec,
+)
+from tests.reference import tracking_kernel_spec as imm_spec
+from tests.safety_cases import safety_instance
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A compiled kernel and its spec: run(case) and spec(case) give the two results,
+    check(got, want, case) raises AssertionError where they differ; cases ((id, builder), ...)."""
+
+    kernel: str
+    run: Callable[[Any], Any]
+    spec: Callable[[Any], Any]
+    check: Callable[[Any, Any, Any], None]
+    cases: tuple[tuple[str, Callable[[], Any]], ...]
+
+
+def _stream(seed: int, n: int, draw: Callable) -> Callable[[int], Any]:
+    """Case k of n cases drawn one after the other from one generator (so a former loop's cases
+    stay the same inputs): a cached list, built on first use."""
+    build = functools.cache(lambda: (lambda rng: [draw(rng, k) for k in range(n)])(np.random.default_rng(seed)))
+    return lambda k: build()[k]
+
+
+# ---------------------------------------------------------------- edge_node.pose.mle_kernel.newton_batch
+_SOLVER = _stream(11, 12, lambda rng, k: (instance(rng, n_views=1 + k % 3, drop=0.1 + 0.2 * (k % 3),
+                                                   lidar=k % 2 == 0)[1], None))
+_PROJECTED = functools.cache(lambda: projection_cases(np.random.default_rng(13)))
+
+
+def _check_newton(got, want, case):
+    np.testing.assert_array_equal(got.iterations, want.iterations)
+    np.testing.assert_array_equal(got.converged, want.converged)
+    np.testing.assert_allclose(got.joints, want.joints, atol=1e-9)
+    np.testing.assert_allclose(got.cost, want.cost, rtol=1e-12)
+    np.testing.assert_allclose(got.covariance, want.covariance, atol=1e-9 * np.abs(want.covariance).max())
+
+
+NEWTON = Pair(
+    "edge_node.pose.mle_kernel.newton_batch",
+    lambda c: mle.refine_poses(**c[0], cov_map=c[1]),
+    lambda c: mle_kernel_spec.refine_poses(**c[0], cov_map=c[1]),
+    _check_newton,
+    tuple((f"views-lidar-drops-{k}", functools.partial(_SOLVER, k)) for k in range(12))
+    # 1-3 people, cov_map G; odd cases: a compressed start stopped after one step (max_iter=1)
+    # whose exact Hessian is not positive definite (the guarded one is taken)
+    + tuple((f"projected-{k}", functools.partial(lambda k: _PROJECTED()[k], k)) for k in range(10)),
+)
+
+
+# ---------------------------------------------------------------- mle_kernel.person_centers_batch
+def _centres_case(seed: int, fallback: bool):
+    """Persons 0, 1 fully observed; with fallback, person 2 has no torso or leg joint (falls back to
+    the others) and person 3 nothing observed (centre 0)."""
+    rng = np.random.default_rng(seed)
+    _, a1 = instance(rng, n_views=2, drop=0.3)
+    _, a2 = instance(rng, n_views=1, drop=0.0, lidar=not fallback)
+    vm = np.concatenate([a1["view_mean"]] + [a2["view_mean"]] * 3)  # views 0, 1: person 0; 2, 3, 4: persons 1-3
+    vc = np.concatenate([a1["view_cov"]] + [a2["view_cov"]] * 3)
+    vv = np.concatenate([a1["view_valid"]] + [a2["view_valid"]] * 3)
+    if fallback:
+        vv[3, mle._CENTER_JOINTS] = False
+        vv[4] = False
+    return mle.quadratic_data(vm, vc, vv, np.array([0, 0, 1, 2, 3]), 4, None, None, None)
+
+
+def _check_centres(got, want, case):
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.all(np.isfinite(got))
+
+
+CENTRES = Pair(
+    "edge_node.pose.mle_kernel.person_centers_batch",
+    mle.person_centers,
+    mle_kernel_spec.person_centers,
+    _check_centres,
+    (("fallback-and-unobserved", functools.partial(_centres_case, 12, True)),
+     ("all-observed", functools.partial(_centres_case, 14, False))),
+)
+
+
+# ---------------------------------------------------------------- edge_node.pose.start_kernel.best_candidates
+_STARTS = _stream(8, 6, lambda rng, k: instance(rng, n_views=1 + k % 2, drop=0.2, lidar=k % 2 == 0)[1])
+_START_KEYS = ("view_mean", "view_cov", "view_valid", "view_person", "n_persons", "lidar_mean", "lidar_cov",
+               "lidar_valid")
+
+
+def _start_arguments(case):
+    """(start, the arguments `initial_pose` passed to the compiled candidate search)."""
+    k, stature, n_yaw = case
+    kw = {a: _STARTS(k)[a] for a in _START_KEYS}
+    seen, real = [], mle._best_candidate_compiled
+
+    def recording(*args):
+        seen.append(args)
+        return real(*args)
+
+    mle._best_candidate_compiled = recording
+    try:
+        out = mle.initial_pose(**kw, stature=stature, n_yaw=n_yaw)
+    finally:
+        mle._best_candidate_compiled = real
+    return out, seen[0]
+
+
+START = Pair(
+    "edge_node.pose.start_kernel.best_candidates",
+    lambda c: _start_arguments(c)[0],
+    lambda c: start_kernel_spec.best_candidates(*_start_arguments(c)[1]),
+    lambda got, want, case: np.testing.assert_allclose(got, want, atol=1e-12),
+    tuple((f"inst{k}-stature-{'est' if st is None else 'given'}", functools.partial(lambda c: c, (k, st, 8)))
+          for k in range(6) for st in (None, np.array([1.75])))
+    + (("three-yaws", functools.partial(lambda c: c, (0, None, 3))),),
+)
+
+
+# ---------------------------------------------------------------- edge_node.backproject._backproject_gaussians
+def _camera(pitch_deg: float) -> CameraGeometry:
+    return CameraGeometry(CameraConfig(id="isn1/left", resolution=(1280, 720), fx=537.0, fy=536.0, cx=641.0,
+                                       cy=359.0, position=(3.0, 0.5, 3.0), yaw_deg=20.0, pitch_deg=pitch_deg))
+
+
+def _pixels_case(pitch_deg: float, shape: tuple, seed: int, sigma_zero: bool = False):
+    rng = np.random.default_rng(seed)
+    px = np.stack([rng.uniform(0, 1280, shape), rng.uniform(0, 720, shape)], -1)
+    z = rng.uniform(0.0, 1.8, shape)
+    s = np.zeros(shape[:1] + (1,) * (len(shape) - 1)) if sigma_zero else rng.uniform(2.0, 6.0, shape[:1] + (1,))
+    return px, z, s, rng.uniform(0.02, 0.1, shape), _camera(pitch_deg).H
+
+
+def _check_backprojection(got, want, case):
+    np.testing.assert_array_equal(got[2], want[2])
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-10, atol=1e-12)
+
+
+def _horizon_case():
+    """A nearly level camera: rays of the top rows go up and never reach the floor (not ok)."""
+    px = np.array([[640.0, 5.0], [640.0, 700.0], [20.0, 40.0]])
+    return px, np.zeros(3), np.full(3, 3.0), np.full(3, 0.05), _camera(5.0).H
+
+
+BACKPROJECT = Pair(
+    "edge_node.backproject._backproject_gaussians",
+    lambda c: backproject_gaussians(*c),
+    lambda c: backproject_spec.backproject_gaussians(*c),
+    _check_backprojection,
+    (("behind-camera-mixed", functools.partial(_pixels_case, 20.0, (6, 17), 3)),
+     ("all-in-front", functools.partial(_pixels_case, 40.0, (4, 17), 4)),
+     ("zero-pixel-sigma", functools.partial(_pixels_case, 40.0, (2, 17), 5, True)),
+     ("rays-above-the-horizon", _horizon_case)),
+)
+
+
+# ---------------------------------------------------------------- edge_node.lidar.cluster._grid_components
+def _lidar_draw(rng, trial):
+    n = int(rng.integers(2, 300))
+    centres = rng.uniform(0, 8, (4, 2))  # blobs plus scattered points
+    xy = np.concatenate([centres[rng.integers(4, size=n // 2)] + rng.normal(0, 0.1, (n // 2, 2)),
+                         rng.uniform(0, 8, (n - n // 2, 2))])
+    step = [0.002, 0.007, 0.03][trial % 3]  # the last makes the range term dominate far away
+    return xy, step
+
+
+_LIDAR = _stream(4, 12, _lidar_draw)
+_ORIGIN = np.array([0.0, 0.0, 3.0])
+
+
+def _lidar_edge(kind: str):
+    if kind == "two-coincident":
+        return np.array([[2.0, 1.0], [2.0, 1.0]]), 0.007
+    if kind == "all-isolated":
+        return np.column_stack([np.arange(6) * 1.5, np.zeros(6)]), 0.002
+    # a chain 0.2 m apart: one component through links each within the 0.22 m base spacing
+    return np.column_stack([1.0 + 0.2 * np.arange(8), np.full(8, 0.5)]), 0.002
+
+
+CLUSTER = Pair(
+    "edge_node.lidar.cluster._grid_components",
+    lambda c: _components(c[0], _ORIGIN, c[1], 0.22, 2.5),
+    lambda c: cluster_spec.single_linkage_labels(c[0], _ORIGIN, c[1], 0.22, 2.5),
+    lambda got, want, case: np.testing.assert_array_equal(got, want),
+    tuple((f"blobs-{k}", functools.partial(_LIDAR, k)) for k in range(12))
+    + tuple((kind, functools.partial(_lidar_edge, kind)) for kind in ("two-coincident", "all-isolated", "chain")),
+)
+
+
+# ---------------------------------------------------------------- central_layer.tracking_kernel
+_PEOPLE_NOISES = [
+    ekf.ProcessNoise(0.15, 0.2, 0.02),
+    ekf.ProcessNoise(1.5, 2.0, 0.3),
+    ekf.ProcessNoise(0.15, 0.2, 0.02, speed_tau_s=0.2),  # the stopping model
+]
+_PEOPLE_RATES = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
+_ROBOT_NOISES = [ekf.ProcessNoise(0.3, 0.3, 0.05), ekf.ProcessNoise(1.2, 1.2, 0.2)]
+_ROBOT_RATES = np.array([[-0.3, 0.3], [1.0, -1.0]])
+_MODEL_SETS = {"people": (_PEOPLE_NOISES, _PEOPLE_RATES), "robot": (_ROBOT_NOISES, _ROBOT_RATES)}
+_TOL = 1e-9
+
+
+def _random_batch(rng, K, M, dt):
+    """K tracks x M models with the hard cases in it: omega = 0, 1e-9 and just either side of the
+    small-turn threshold, headings spread across the +-pi wrap, fast turns, standing people."""
+    xs = np.column_stack([
+        rng.normal(0, 3, (K * M, 2)), rng.uniform(-np.pi, np.pi, K * M), rng.uniform(-1.8, 1.8, K * M),
+        rng.normal(0, 0.6, K * M),
+    ]).reshape(K, M, 5)
+    T = max(abs(dt), 1e-3)
+    small = ekf._SMALL_TURN / T
+    xs[0, :, 4] = 0.0
+    xs[1, :, 4] = 1e-9
+    xs[2, :, 4] = small * (1 - 1e-6) * np.array([1, -1, 1][:M])
+    xs[3, :, 4] = small * (1 + 1e-6) * np.array([-1, 1, 1][:M])
+    xs[4, :, 2] = np.array([np.pi - 0.01, -np.pi + 0.01, np.pi][:M])  # models on both sides of the wrap
+    xs[5, :, 2] = np.array([np.pi, -np.pi + 1e-12, np.pi - 1e-12][:M])
+    xs[6, :, 3] = 0.0  # standing
+    xs[7, :, 4] = 2.5  # fast turn
+    A = rng.normal(size=(K, M, 5, 5)) * 0.15
+    Ps = A @ np.swapaxes(A, -1, -2) + 0.01 * np.eye(5)
+    mu = rng.dirichlet(np.ones(M), K)
+    mu[8] = 1.0 / M  # a newborn's uniform probabilities
+    mu[9] = np.array([1 - 1e-4 * (M - 1)] + [1e-4] * (M - 1))  # one model dominant at the floor
+    return xs, Ps, mu
+
+
+def _assert_states_close(a, b, tol=_TOL):
+    """States (..., 5): yaw compared as a wrapped difference; all entries to tol relative to their scale."""
+    d = a - b
+    d[..., 2] = ekf.wrap_angle(d[..., 2])
+    scale = np.maximum(1.0, np.abs(b))
+    assert np.all(np.abs(d) <= tol * scale), float(np.max(np.abs(d) / scale))
+
+
+def _assert_close(a, b, tol=_TOL):
+    scale = np.maximum(1.0, np.abs(b).max())
+    assert np.max(np.abs(a - b)) <= tol * scale, float(np.max(np.abs(a - b)) / scale)
+
+
+def _transition_kernel(rates):
+    out = []
+    for dt in (0.0, 0.01, -0.1, 0.37, 3.0, 40.0):
+        Pi = np.empty_like(rates)
+        tracking_kernel.transition_matrix(rates, dt, imm._EXPM_ORDER, Pi)
+        out.append(Pi)
+    return np.array(out)
+
+
+def _check_transition(got, want, case):
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.sum(axis=-1), 1.0)
+
+
+TRANSITION = Pair(
+    "central_layer.tracking_kernel.transition_matrix",
+    _transition_kernel,
+    lambda rates: np.array([imm_spec.transition_matrix(rates, dt) for dt in (0.0, 0.01, -0.1, 0.37, 3.0, 40.0)]),
+    _check_transition,
+    (("people-3-models", lambda: _PEOPLE_RATES), ("robot-2-models", lambda: _ROBOT_RATES),
+     ("no-switching", lambda: np.zeros((2, 2))), ("fast-switching", lambda: np.array([[-5.0, 5.0], [2.0, -2.0]]))),
+)
+
+
+def _angles():
+    return np.concatenate([[np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, 7.0, -7.0, 1e3, -1e3, np.pi + 1e-12],
+                           np.random.default_rng(0).uniform(-20, 20, 200)])
+
+
+def _check_wrap(got, want, case):
+    assert np.all(got > -np.pi) and np.all(got <= np.pi)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+WRAP = Pair(
+    "central_layer.tracking_kernel.wrap_angle",
+    lambda a: np.array([tracking_kernel.wrap_angle(float(v)) for v in a]),
+    ekf.wrap_angle,
+    _check_wrap,
+    (("pi-multiples-and-random", _angles),),
+)
+
+
+def _predict_case(model_set: str, dt: float):
+    noises, rates = _MODEL_SETS[model_set]
+    rng = np.random.default_rng(int(1000 * abs(dt)) + len(noises))
+    return (*_random_batch(rng, 12, len(noises), dt), dt, model_set)
+
+
+def _predict_kernel(case):
+    xs, Ps, mu, dt, model_set = case
+    return imm.predict_combined(xs, Ps, mu, dt, imm.ModelSet.of(*_MODEL_SETS[model_set]))
+
+
+def _predict_spec(case):
+    xs, Ps, mu, dt, model_set = case
+    x1, P1, c1 = imm_spec.predict_batch(xs, Ps, mu, dt, *_MODEL_SETS[model_set])
+    return (x1, P1, c1, *imm_spec.combine_batch(x1, P1, c1))
+
+
+def _check_predict(got, want, case):
+    x1, P1, c1, X, PP = got
+    _assert_states_close(x1, want[0])
+    _assert_close(P1, want[1])
+    _assert_close(c1, want[2])
+    _assert_states_close(X, want[3])
+    _assert_close(PP, want[4])
+    assert np.all((X[:, 2] > -np.pi) & (X[:, 2] <= np.pi)) and np.all((x1[..., 2] > -np.pi) & (x1[..., 2] <= np.pi))
+    xs, Ps, mu, dt, model_set = case
+    if model_set == "people" and dt > 0:
+        # the stopping model really decays the speed of its (mixed) state: v' = v e^{-dt/tau}
+        assert np.any(np.abs(x1[:, 2, 3]) < np.abs(x1[:, 0, 3]) - 1e-6)
+    # the wrapper of the general API agrees too
+    xb, Pb, cb = imm.predict_batch(xs, Ps, mu, dt, *_MODEL_SETS[model_set])
+    assert np.array_equal(xb, x1) and np.array_equal(Pb, P1) and np.array_equal(cb, c1)
+
+
+PREDICT = Pair(
+    "central_layer.tracking_kernel.imm_predict",
+    _predict_kernel,
+    _predict_spec,
+    _check_predict,
+    tuple((f"{m}-dt{dt}", functools.partial(_predict_case, m, dt)) for m in ("people", "robot")
+          for dt in (0.1, 0.033, -0.07, 0.0, 0.6, 4.0)),
+)
+
+
+def _measurements(rng, xs, no_yaw):
+    """[x, y, yaw] measurements near model 0 of each track (yaw innovations across the wrap),
+    per model (K, M, 3); rows no_yaw: position only (each model's own yaw, R_yaw = 1e8)."""
+    K, M = xs.shape[:2]
+    z = np.column_stack([xs[:, 0, :2] + rng.normal(0, 0.15, (K, 2)), ekf.wrap_angle(xs[:, 0, 2] + rng.normal(0, 0.4, K))])
+    z[4, 2] = -xs[4, 0, 2]  # near +-pi on the other side of the wrap
+    zj = np.repeat(z[:, None, :], M, axis=1)
+    zj[no_yaw, :, 2] = xs[no_yaw, :, 2]
+    L = rng.normal(size=(K, 2, 2)) * 0.05
+    R = np.zeros((K, 3, 3))
+    R[:, :2, :2] = L @ np.swapaxes(L, -1, -2) + 0.03**2 * np.eye(2)
+    R[:, 2, 2] = np.where(no_yaw, 1.0e8, rng.uniform(0.08, 1.0, K) ** 2)
+    return z, zj, R
+
+
+def _update_case(model_set: str, seed: int):
+    """Predicted tracks (by the spec), measurements with position-only rows (one across the wrap)."""
+    noises, rates = _MODEL_SETS[model_set]
+    M = len(noises)
+    rng = np.random.default_rng(10 + seed)
+    xs0, Ps0, mu0 = _random_batch(rng, 12, M, 0.1)
+    xs, Ps, c = imm_spec.predict_batch(xs0, Ps0, mu0, 0.1, noises, rates)
+    no_yaw = rng.random(12) < 0.4
+    no_yaw[5] = True
+    z, zj, R = _measurements(rng, xs, no_yaw)
+    return dict(xs=xs, Ps=Ps, c=c, z=z, zj=zj, R=R, no_yaw=no_yaw, rng=rng)
+
+
+def _update_spec(case):
+    xs, Ps, c, zj, R = (case[k] for k in ("xs", "Ps", "c", "zj", "R"))
+    K, M = c.shape
+    x1, P1, mu1 = imm_spec.update_batch(xs, Ps, c, zj, R)
+    nis = ekf.update_batch(xs.reshape(-1, 5), Ps.reshape(-1, 5, 5), zj.reshape(-1, 3),
+                           np.repeat(R, M, axis=0))[4].reshape(K, M)
+    return (x1, P1, mu1, *imm_spec.combine_batch(x1, P1, mu1), nis)
+
+
+def _check_update(got, want, case):
+    x1, P1, mu1, X, PP, nis = got
+    _assert_states_close(x1, want[0])
+    _assert_close(P1, want[1])
+    _assert_close(mu1, want[2])
+    _assert_close(nis, want[5])
+    _assert_states_close(X, want[3])
+    _assert_close(PP, want[4])
+    xs, Ps, c, z, R, no_yaw = (case[k] for k in ("xs", "Ps", "c", "z", "R", "no_yaw"))
+    M = c.shape[1]
+    assert np.all(mu1 >= imm._MU_FLOOR / (1 + M * imm._MU_FLOOR) - 1e-15) and np.allclose(mu1.sum(axis=1), 1.0)
+    # position-only rows are (up to the 1e-8 information of R_yaw = 1e8) the m = 2 update of [x, y]
+    for k in np.flatnonzero(no_yaw):
+        for j in range(M):
+            r = ekf.update(xs[k, j], Ps[k, j], z[k, :2], R[k, :2, :2])
+            assert np.allclose(x1[k, j], r.x, atol=1e-6) and np.allclose(P1[k, j], r.P, atol=1e-6)
+    # the tracker's form (`imm_update_detections`): the same measurements gathered from a detection set
+    rng, D = np.random.default_rng(99), 15
+    perm = rng.permutation(D)[:12]
+    pos, pos_cov, yaw, yaw_var = rng.normal(size=(D, 2)), np.tile(np.eye(2), (D, 1, 1)), rng.normal(size=D), np.ones(D)
+    pos[perm], pos_cov[perm], yaw[perm], yaw_var[perm] = z[:, :2], R[:, :2, :2], z[:, 2], np.where(no_yaw, 1.0, R[:, 2, 2])
+    out = imm.update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, perm, ~no_yaw, 1.0e8)
+    for a, b in zip(out, got):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+UPDATE = Pair(
+    "central_layer.tracking_kernel.imm_update",
+    lambda c: imm.update_combined(c["xs"], c["Ps"], c["c"], c["zj"], c["R"]),
+    _update_spec,
+    _check_update,
+    tuple((f"{m}-seed{s}", functools.partial(_update_case, m, s)) for m in ("people", "robot") for s in (0, 1, 2)),
+)
+
+_COMBINE = _stream(5, 2, lambda rng, k: _random_batch(rng, 12, 2 + k, 0.1))
+
+
+def _check_combine(got, want, case):
+    _assert_states_close(got[0], want[0])
+    _assert_close(got[1], want[1])
+    xs, Ps, mu = case
+    for k in range(xs.shape[0]):  # and the single-track form
+        x1, P1 = imm_spec.combine(xs[k], Ps[k], mu[k])
+        _assert_states_close(got[0][k], x1)
+        _assert_close(got[1][k], P1)
+
+
+COMBINE = Pair(
+    "central_layer.tracking_kernel.imm_combine",
+    lambda c: imm.combine_batch(*c),
+    lambda c: imm_spec.combine_batch(*c),
+    _check_combine,
+    (("2-models", functools.partial(_COMBINE, 0)), ("3-models", functools.partial(_COMBINE, 1))),
+)
+
+
+# ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
+def _clustering_case(seed: int):
+    rng = np.random.default_rng(seed)
+    pos, cov, cls, offs = scene(rng, n_nodes=int(rng.integers(1, 5)))
+    if seed == 3:  # a node with no detections in the middle
+        pos[0], cov[0], cls[0] = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, int)
+        offs = np.concatenate([[0], np.cumsum([p.shape[0] for p in pos])])
+    return (np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), offs), (pos, cov, cls)
+
+
+def _crowded_case(seed: int):
+    return crowded_scene(np.random.default_rng(100 + seed)), None
+
+
+def _check_clustering(got, want, case):
+    assert np.array_equal(got.cid, want.cid) and np.array_equal(got.cls, want.cls)
+    assert (got.cid >= 0).all() and got.n == want.n
+    np.testing.assert_allclose(got.position, want.position, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got.cov, want.cov, rtol=1e-12, atol=1e-15)
+    if case[1] is not None:  # the list form: every detection once, at most one per node per cluster, classes agree
+        pos, cov, cls = case[1]
+        cl = cluster_across_nodes(pos, cov, cls, gate_chi2=13.8, gate_m=0.8)
+        assert sorted(m for c in cl for m in c) == sorted((k, i) for k in range(len(pos)) for i in range(pos[k].shape[0]))
+        for c in cl:
+            assert len({k for k, _ in c}) == len(c)
+            assert len({int(cls[k][i]) for k, i in c}) == 1
+
+
+CLUSTERING = Pair(
+    "central_layer.fusion_kernel.merge_node",
+    lambda c: cluster_rows(*c[0], gate_chi2=13.8, gate_m=0.8),
+    lambda c: fusion_kernel_spec.cluster_rows(*c[0], gate_chi2=13.8, gate_m=0.8),
+    _check_clustering,
+    tuple((f"nodes-seed{s}", functools.partial(_clustering_case, s)) for s in range(8))
+    # objects closer than the gate: competing pairs go back to the Hungarian assignment
+    + tuple((f"crowded-seed{s}", functools.partial(_crowded_case, s)) for s in range(6)),
+)
+
+
+# ---------------------------------------------------------------- central_layer.planning.qp_kernel
+L_F = L_R = 1.2
+
+
+def _rollout_draw(rng, k):
+    x0 = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-np.pi, np.pi)])
+    u = np.column_stack([rng.uniform(-0.7, 0.7, (20, 2)), rng.uniform(-1.6, 1.6, (20, 2))])  # past +-pi/2: clipped
+    return x0, u
+
+
+def _rollout_kernel(case):
+    x0, u = case
+    xbar, A, B = np.empty((21, 3)), np.empty((20, 3, 3)), np.empty((20, 3, 4))
+    qp_kernel.linearised_rollout(x0, u, L_F, L_R, 0.1, kin.STEER_EPS, xbar, A, B)
+    return xbar, A, B
+
+
+def _check_rollout(got, want, case):
+    np.testing.assert_allclose(got[0], want[0], rtol=0, atol=1e-11)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-9, atol=1e-9)
+
+
+_ROLLOUTS = _stream(0, 20, _rollout_draw)
+ROLLOUT = Pair(
+    "central_layer.planning.qp_kernel.linearised_rollout",
+    _rollout_kernel,
+    lambda c: qp_kernel_spec.linearised_rollout(*c, L_F, L_R, 0.1),
+    _check_rollout,
+    tuple((f"steer-beyond-pi/2-{k}", functools.partial(_ROLLOUTS, k)) for k in range(20)),
+)
+
+_FIELDS = {"ps": PersonalSpaceField(1.0, 0.5, 4.0), "symmetric": SymmetricField(0.9)}
+_BODY = footprint_border_points(2.6, 1.0, 0.4)
+_CUTOFF = 5.0
+
+
+def _field_draw(rng, k):
+    K, H = 20, int(rng.integers(1, 12))
+    xs = np.column_stack([np.cumsum(rng.uniform(0, 0.08, K)), rng.normal(0, 0.1, K), rng.normal(0, 0.2, K)])
+    humans = np.column_stack([rng.uniform(-3, 12, H), rng.uniform(-2, 2, H), rng.uniform(-np.pi, np.pi, H),
+                              rng.uniform(0, 1.2, H), rng.normal(0, 0.2, H)])
+    return xs, predict_cvtr(humans, K, 0.1)
+
+
+_FIELD_CASES = {name: _stream(1, 10, _field_draw) for name in _FIELDS}
+
+
+def _field_kernel(case):
+    name, (xs, hp) = case
+    kind, params = qp_kernel_spec.field_kind(_FIELDS[name])
+    grad, hess = np.empty((xs.shape[0], 3)), np.empty((xs.shape[0], 3, 3))
+    qp_kernel.field_gauss_newton(xs, _BODY, hp, kind, params, 15.0, _CUTOFF, grad, hess)
+    return grad, hess
+
+
+def _check_field(got, want, case):
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
+
+
+FIELD = Pair(
+    "central_layer.planning.qp_kernel.field_gauss_newton",
+    _field_kernel,
+    lambda c: qp_kernel_spec.field_gauss_newton(c[1][0], _BODY, c[1][1], _FIELDS[c[0]], 15.0, _CUTOFF),
+    _check_field,
+    tuple((f"{name}-{k}", functools.partial(lambda n, k: (n, _FIELD_CASES[n](k)), name, k))
+          for name in _FIELDS for k in range(10)),
+)
+
+_CLEARANCE_SHAPES = ((0, 8), (3, 8), (8, 8), (14, 8), (5, 2))  # (H people, Hc rows per step)
+
+
+def _clearance_draw(rng, k):
+    H, Hc = _CLEARANCE_SHAPES[k]
+    K = 20
+    xs = np.column_stack([rng.uniform(0, 3, K), rng.normal(0, 0.2, K), rng.uniform(-np.pi, np.pi, K)])
+    hp = np.concatenate([xs[:, None, :2] + rng.uniform(-7, 7, (K, H, 2)), np.zeros((K, H, 1))], -1)
+    if H:
+        hp[:, 0, :2] = xs[:, :2] + 0.2 * rng.normal(size=(K, 2))  # one person inside the footprint
+    return xs, np.ascontiguousarray(hp), Hc
+
+
+_CLEARANCE = _stream(2, len(_CLEARANCE_SHAPES), _clearance_draw)
+_HALF_L, _HALF_W, _NEED = 1.3, 0.5, 0.4
+
+
+def _clearance_kernel(case):
+    xs, hp, Hc = case
+    vals, ub = np.empty((xs.shape[0], Hc, 3)), np.empty((xs.shape[0], Hc))
+    qp_kernel.human_clearance_rows(xs, hp, _HALF_L, _HALF_W, _NEED, HUMAN_ACTIVE_RANGE_M, INF, vals, ub)
+    return vals, ub
+
+
+def _check_clearance(got, want, case):
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-12, atol=1e-12)
+
+
+CLEARANCE = Pair(
+    "central_layer.planning.qp_kernel.human_clearance_rows",
+    _clearance_kernel,
+    lambda c: qp_kernel_spec.human_clearance_rows(c[0], c[1], _HALF_L, _HALF_W, _NEED, HUMAN_ACTIVE_RANGE_M, INF,
+                                                  c[2]),
+    _check_clearance,
+    tuple((f"{H}-people-{Hc}-rows", functools.partial(_CLEARANCE, k)) for k, (H, Hc) in enumerate(_CLEARANCE_SHAPES)),
+)
+
+
+# ---------------------------------------------------------------- central_layer.planning.safety_kernel.first_safe
+_SAFETY_FILTER = functools.cache(lambda: BrakingSafetyFilter(RobotConfig(), 0.1, SafetyConfig()))
+_SAFETY = _stream(7, 300, lambda rng, k: safety_instance(rng))
+_SAFETY_CHUNK = 50
+
+
+def _safety_checks(chunk: int):
+    """Candidates of the random checks chunk*50 ... (chunk+1)*50 - 1: (pose, u_prev, cands, people, std)
+    with the reachable people only, as `BrakingSafetyFilter.check` passes them to the kernel."""
+    f = _SAFETY_FILTER()
+    out = []
+    for k in range(chunk * _SAFETY_CHUNK, (chunk + 1) * _SAFETY_CHUNK):
+        pose, u_prev, u, h, std = _SAFETY(k)
+        s = f.stop_input(u_prev)
+        cands = np.ascontiguousarray(s[None] + f.alphas[:, None] * (u - s)[None])
+        near = f.reachable(pose, h, std)
+        out.append((pose, u_prev, cands, np.ascontiguousarray(h[near]), np.ascontiguousarray(std[near])))
+    return out
+
+
+def _safety_edges():
+    """No people; a person beside a standing bed; a person right in front of a fast one."""
+    f = _SAFETY_FILTER()
+    pose = np.array([1.0, 0.0, 0.0])
+    out = []
+    for v, person in ((0.0, None), (0.0, [2.0, 0.8, 0.0, 0.0, 0.0]), (0.7, [2.6, 0.0, np.pi, 1.0, 0.0])):
+        u_prev = np.array([v, v, 0.0, 0.0])
+        s = f.stop_input(u_prev)
+        u = np.array([0.7, 0.7, 0.0, 0.0])
+        cands = np.ascontiguousarray(s[None] + f.alphas[:, None] * (u - s)[None])
+        h = np.zeros((0, 5)) if person is None else np.array([person])
+        out.append((pose, u_prev, cands, h, np.zeros(len(h))))
+    return out
+
+
+def _first_safe_kernel(checks):
+    f, rows = _SAFETY_FILTER(), []
+    for pose, u_prev, cands, h, std in checks:
+        out = np.empty(2)
+        i = safety_kernel.first_safe(pose, u_prev, cands, h, std, f._params, out)
+        rows.append((i, out[0], out[1]))
+    return np.array(rows)
+
+
+def _first_safe_spec(checks):
+    """The first candidate the spec finds safe (C if none), its smallest clearance while moving and
+    its stop time (of the last candidate if none is safe)."""
+    f, rows = _SAFETY_FILTER(), []
+    for pose, u_prev, cands, h, std in checks:
+        unsafe, nearest, v = safety_kernel_spec.unsafe(f, pose, u_prev, cands, h, std)
+        ok = np.flatnonzero(~unsafe)
+        i = int(ok[0]) if len(ok) else len(cands)
+        j = min(i, len(cands) - 1)
+        rows.append((i, nearest[j], f._stop_time(v[j:j + 1])[0]))
+    return np.array(rows)
+
+
+def _check_first_safe(got, want, case):
+    np.testing.assert_array_equal(got[:, 0], want[:, 0])
+    np.testing.assert_allclose(got[:, 1:], want[:, 1:], rtol=0, atol=1e-9)
+
+
+FIRST_SAFE = Pair(
+    "central_layer.planning.safety_kernel.first_safe",
+    _first_safe_kernel,
+    _first_safe_spec,
+    _check_first_safe,
+    tuple((f"random-{k}", functools.partial(_safety_checks, k)) for k in range(300 // _SAFETY_CHUNK))
+    + (("no-people-standing-fast", _safety_edges),),
+)
+
+
+PAIRS = (NEWTON, CENTRES, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, CLUSTERING,
+         ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)
+_CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
+
+
+@pytest.mark.parametrize("pair, build", _CASES)
+def test_kernel_equals_its_spec(pair: Pair, build):
+    case = build()
+    pair.check(pair.run(case), pair.spec(case), case)
+
+
+def _perturbed(result):
+    """The result with its first array (or number) changed: a float array by 1e-3 of its scale at
+    its first finite entry, an integer or bool array at its first entry."""
+    if dataclasses.is_dataclass(result):
+        for fld in dataclasses.fields(result):
+            v = getattr(result, fld.name)
+            if isinstance(v, np.ndarray) and v.dtype.kind == "f" and v.size:
+                return dataclasses.replace(result, **{fld.name: _perturbed(v)})
+    if isinstance(result, tuple):
+        return (_perturbed(result[0]),) + result[1:]
+    a = np.array(result, copy=True)
+    flat = a.reshape(-1)
+    if a.dtype.kind == "f":
+        k = int(np.flatnonzero(np.isfinite(flat))[0])
+        flat[k] += 1e-3 * max(1.0, float(np.abs(flat[np.isfinite(flat)]).max()))
+    elif a.dtype.kind == "b":
+        flat[0] = ~flat[0]
+    else:
+        flat[0] += 1
+    return a
+
+
+@pytest.mark.parametrize("pair", PAIRS, ids=[p.kernel for p in PAIRS])
+def test_every_check_rejects_a_perturbed_result(pair: Pair):
+    """Each pair's check fails on the kernel's own result with one entry changed (so an equality
+    that holds is not an empty check)."""
+    case = pair.cases[0][1]()
+    got = pair.run(case)
+    with pytest.raises(AssertionError):
+        pair.check(_perturbed(got), got, case)
