@@ -27,7 +27,7 @@ from central_layer.planning.safety import BrakingSafetyFilter
 from edge_node.backproject import backproject_gaussians
 from edge_node.camera import CameraGeometry
 from edge_node.lidar.cluster import _components
-from edge_node.pose import mle
+from edge_node.pose import mle, mle_kernel
 from schemas import kinematics as kin
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
@@ -121,6 +121,119 @@ CENTRES = Pair(
     _check_centres,
     (("fallback-and-unobserved", functools.partial(_centres_case, 12, True)),
      ("all-observed", functools.partial(_centres_case, 14, False))),
+)
+
+
+# ---------------------------------------------------------------- mle_kernel's data terms and start helpers
+def _data_case(kind: str):
+    """Kernel arguments of `mle_kernel.quadratic_sums` (C-contiguous, the kernel's dtypes) and the
+    start init (P, 17, 3): one or two people from the solver's instances; 'degenerate': valid joints
+    with a singular, a negative definite and a huge covariance (all ignored or kept as the kernel
+    does); 'lidar-sets': two LiDAR sets for person 0, none for person 1 (who has no view either)."""
+    a = _SOLVER(0 if kind != "views-only" else 1)[0]
+    vm, vc, vv = (np.array(a[k]) for k in ("view_mean", "view_cov", "view_valid"))
+    vp = np.zeros(vm.shape[0], np.int64)
+    lm, lc, lv, lp = mle._NO_LIDAR
+    init = np.array(a["init"])
+    if a["lidar_mean"] is not None and kind != "views-only":
+        lm, lc, lv, lp = (np.array(a["lidar_mean"]), np.array(a["lidar_cov"]), np.array(a["lidar_valid"]),
+                          np.zeros(1, np.int64))
+    if kind == "degenerate":
+        vv[0, :4] = True
+        vc[0, 0] = 0.0
+        vc[0, 1] = -np.eye(3)
+        vc[0, 2] = 1e200 * np.eye(3)
+        vc[0, 3] = np.diag([1.0, 1.0, 0.0])
+    if kind == "lidar-sets":
+        lm, lc, lv = np.concatenate([lm, lm + 0.05]), np.concatenate([lc, 2.0 * lc]), np.concatenate([lv, ~lv])
+        lp = np.zeros(2, np.int64)
+        init = np.concatenate([init, init + 1.0])
+    p = init.shape[0]
+    c = np.ascontiguousarray
+    args = (c(vm), c(vc), c(vv), vp, p, c(lm), c(lc), c(lv), lp)
+    return args, init
+
+
+def _check_data(got, want, case):
+    A, b, cc, obs = got
+    np.testing.assert_array_equal(obs, want[3])
+    np.testing.assert_allclose(A, want[0], rtol=1e-10, atol=1e-10 * np.abs(want[0]).max())
+    np.testing.assert_allclose(b, want[1], rtol=1e-10, atol=1e-10 * np.abs(want[1]).max())
+    np.testing.assert_allclose(cc, want[2], rtol=1e-10)
+
+
+_DATA_KINDS = ("views-lidar", "views-only", "degenerate", "lidar-sets")
+QUADRATIC = Pair(
+    "edge_node.pose.mle_kernel.quadratic_sums",
+    lambda c: mle_kernel.quadratic_sums(*c[0]),
+    lambda c: mle_kernel_spec.quadratic_sums(*c[0]),
+    _check_data,
+    tuple((kind, functools.partial(_data_case, kind)) for kind in _DATA_KINDS),
+)
+
+
+def _centred_case(kind: str):
+    args, init = _data_case(kind)
+    A, b, c, observed = mle_kernel.quadratic_sums(*args)
+    return A, b, c, observed, init, 1.0 / 0.5**2
+
+
+def _check_centred(got, want, case):
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-9 * max(1.0, np.abs(case[2]).max()))
+
+
+CENTRED = Pair(
+    "edge_node.pose.mle_kernel.centred_form",
+    lambda c: mle_kernel.centred_form(*c),
+    lambda c: mle_kernel_spec.centred_form(*c),
+    _check_centred,
+    tuple((kind, functools.partial(_centred_case, kind)) for kind in _DATA_KINDS),
+)
+
+
+def _matrices(kind: str):
+    rng = np.random.default_rng(21)
+    if kind == "random":
+        M = rng.normal(size=(40, 3, 3))
+        return M
+    if kind == "near-singular":
+        M = rng.normal(size=(10, 3, 3))
+        M[:, 2] = M[:, 0] + 1e-9 * rng.normal(size=(10, 3))
+        return M
+    # exactly singular: zeros, rank 1, a zero row (inf / NaN, no exception)
+    u = rng.normal(size=3)
+    return np.array([np.zeros((3, 3)), np.outer(u, u), np.diag([1.0, 2.0, 0.0])])
+
+
+def _check_inv3(got, want, case):
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, equal_nan=True)
+
+
+INV3 = Pair(
+    "edge_node.pose.mle_kernel.inv3_batch",
+    lambda m: mle_kernel.inv3_batch(np.ascontiguousarray(m)),
+    mle_kernel_spec.inv3_batch,
+    _check_inv3,
+    tuple((kind, functools.partial(_matrices, kind)) for kind in ("random", "near-singular", "singular")),
+)
+
+
+def _covariances(kind: str):
+    if kind == "back-projected":
+        return np.ascontiguousarray(np.array(_SOLVER(2)[0]["view_cov"]).reshape(-1, 3, 3))
+    # zero (the 1e-300 floor), isotropic (stays -e_z), dominant axis pointing up (flipped down)
+    up = np.diag([0.01, 0.01, 1.0]) + 0.3 * np.outer([1.0, 0.0, 1.0], [1.0, 0.0, 1.0])
+    return np.array([np.zeros((3, 3)), np.eye(3), up, -up])
+
+
+RAY_AXIS = Pair(
+    "edge_node.pose.mle_kernel.ray_axis_batch",
+    mle_kernel.ray_axis_batch,
+    mle_kernel_spec.ray_axis_batch,
+    lambda got, want, case: np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15),
+    tuple((kind, functools.partial(_covariances, kind)) for kind in ("back-projected", "edge-cases")),
 )
 
 
@@ -681,7 +794,7 @@ FIRST_SAFE = Pair(
 )
 
 
-PAIRS = (NEWTON, CENTRES, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, CLUSTERING,
+PAIRS = (NEWTON, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, CLUSTERING,
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

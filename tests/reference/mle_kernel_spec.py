@@ -1,5 +1,6 @@
-"""Numpy specification of `edge_node.pose.mle_kernel`: the damped Newton of eq. 7 (`newton_batch`)
-and the person centres of the start (`person_centers_batch`).
+"""Numpy specification of `edge_node.pose.mle_kernel`: the damped Newton of eq. 7 (`newton_batch`),
+the data terms (`quadratic_sums`, `centred_form`), the start's helpers (`person_centers_batch`,
+`ray_axis_batch`) and the 3x3 inverse (`inv3_batch`, `adjugate3`).
 
 The dense batched form of the algorithm the kernel runs block-sparse, person by person (same
 damping, gain ratio, exact / guarded Hessian switch, stopping rules, Laplace covariance): the
@@ -21,7 +22,6 @@ from edge_node.pose.mle import (
     NJ,
     PoseRefinement,
     QuadraticData,
-    _inv3,
     _laplace_cov,
     _Problem,
     project_covariance,
@@ -183,6 +183,11 @@ def newton(prob: _Problem, x: np.ndarray, max_iter: int, tol: float,
     )
 
 
+def _inv3(m: np.ndarray) -> np.ndarray:
+    """`inv3_batch` of matrices (..., 3, 3)."""
+    return inv3_batch(m.reshape(-1, 3, 3)).reshape(m.shape)
+
+
 def person_centers(q: QuadraticData) -> np.ndarray:
     """Specification of `mle_kernel.person_centers_batch` (`mle.person_centers`): the horizontal centre
     (P, 2) of each person, the torso and leg joints' fused means weighted by their horizontal
@@ -200,3 +205,81 @@ def person_centers(q: QuadraticData) -> np.ndarray:
     mall = np.matmul(_inv3(Aall), np.where(q.observed[..., None], q.b, 0.0)[..., None])[..., 0]
     cen2 = np.einsum("pj,pjk->pk", anyw, mall[..., :2]) / np.maximum(anyw.sum(1), 1e-300)[:, None]
     return np.where((wsum > 0)[:, None], cen, cen2)
+
+
+# ------------------------------------------------------------- the data terms and the start's helpers
+def adjugate(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(adj(S) (..., 3, 3), det S (...)) of 3x3 matrices S (..., 3, 3): adj_ij the (j, i) cofactor,
+    det S = S_00 adj_00 + S_01 adj_10 + S_02 adj_20 (`mle_kernel.adjugate3`)."""
+    a = S
+    W = np.empty_like(a)
+    W[..., 0, 0] = a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1]
+    W[..., 0, 1] = a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2]
+    W[..., 0, 2] = a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]
+    W[..., 1, 0] = a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2]
+    W[..., 1, 1] = a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
+    W[..., 1, 2] = a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]
+    W[..., 2, 0] = a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]
+    W[..., 2, 1] = a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1]
+    W[..., 2, 2] = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    det = a[..., 0, 0] * W[..., 0, 0] + a[..., 0, 1] * W[..., 1, 0] + a[..., 0, 2] * W[..., 2, 0]
+    return W, det
+
+
+def inv3_batch(m: np.ndarray) -> np.ndarray:
+    """m^-1 = adj(m) / det m (N, 3, 3); inf / NaN where m is singular (`mle_kernel.inv3_batch`)."""
+    W, det = adjugate(m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return W / det[:, None, None]
+
+
+def ray_axis_batch(cov: np.ndarray) -> np.ndarray:
+    """Dominant eigenvector (N, 3) of cov (N, 3, 3) by 3 power iterations from v = -e_z,
+    v <- C v / max(|C v|, 1e-300), then the sign with v_z <= 0 (`mle_kernel.ray_axis_batch`)."""
+    v = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (cov.shape[0], 3))
+    for _ in range(3):
+        w = np.einsum("nij,nj->ni", cov, v)
+        v = w / np.maximum(np.sqrt(np.sum(w * w, axis=1)), 1e-300)[:, None]
+    return np.where(v[:, 2:3] > 0, -v, v)
+
+
+def quadratic_sums(view_mean, view_cov, view_valid, view_person, n_persons, lidar_mean, lidar_cov, lidar_valid,
+                   lidar_person):
+    """A (P, 17, 3, 3) = sum Sigma^-1, b (P, 17, 3) = sum Sigma^-1 mu, c (P,) = sum mu^T Sigma^-1 mu,
+    observed (P, 17) over the views (V, 17, ...) of person view_person and the LiDAR sets (L, 17, ...)
+    of person lidar_person (`mle_kernel.quadratic_sums`). Sigma^-1 = adj(S) / det S of
+    S = (Sigma + Sigma^T) / 2; a joint counts only if valid, det S != 0 and finite, the inverse
+    finite with a positive trace; observed where some counted inverse has W_00 > 0."""
+    mean = np.concatenate([view_mean, lidar_mean])
+    cov = np.concatenate([view_cov, lidar_cov])
+    valid = np.concatenate([view_valid, lidar_valid])
+    person = np.concatenate([view_person, lidar_person]).astype(np.int64)
+    S = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        W, det = adjugate(S)
+        W = W / det[..., None, None]
+    use = valid & (det != 0.0) & np.isfinite(det)
+    use &= np.all(np.isfinite(W), axis=(-1, -2)) & (np.trace(W, axis1=-2, axis2=-1) > 0.0)
+    W = np.where(use[..., None, None], W, 0.0)
+    Wm = np.einsum("njab,njb->nja", W, np.where(use[..., None], mean, 0.0))
+    p, nj = int(n_persons), mean.shape[1]
+    A, b, c = np.zeros((p, nj, 3, 3)), np.zeros((p, nj, 3)), np.zeros(p)
+    observed = np.zeros((p, nj), bool)
+    np.add.at(A, person, W)
+    np.add.at(b, person, Wm)
+    np.add.at(c, person, np.einsum("nja,nja->n", Wm, np.where(use[..., None], mean, 0.0)))
+    np.logical_or.at(observed, person, use & (W[..., 0, 0] > 0.0))
+    return A, b, c, observed
+
+
+def centred_form(A, b, c, observed, init, w_unobserved):
+    """The data terms in centred form sum_j (x_j - m_j)^T A'_j (x_j - m_j) + k, with the weak prior
+    w_u |x_j - x0_j|^2 on the unobserved joints: A'_j = A_j + w_u I, b'_j = b_j + w_u x0_j,
+    c' = c + w_u sum |x0_j|^2 (unobserved j), m_j = A'_j^-1 b'_j, k = c' - sum_j b'_j^T m_j
+    (`mle_kernel.centred_form`) -> A' (P, 17, 3, 3), m (P, 17, 3), k (P,)."""
+    un = ~observed
+    A1 = A + np.where(un[..., None, None], w_unobserved * np.eye(3), 0.0)
+    b1 = b + np.where(un[..., None], w_unobserved * init, 0.0)
+    k = c + np.sum(np.where(un, w_unobserved * np.sum(init * init, axis=-1), 0.0), axis=1)
+    m = np.linalg.solve(A1, b1[..., None])[..., 0]
+    return A1, m, k - np.einsum("pja,pja->p", b1, m)
