@@ -10,31 +10,10 @@ from central_layer.association import (
     _BIG,
     cluster_rows,
     gated_assignment,
-    gated_costs,
-    mahalanobis_cost,
 )
 from central_layer.fusion import _floor_cov
 from tests.fusion_cases import covs as _covs
 from tests.fusion_cases import crowded_scene
-from tests.fusion_cases import scene as _scene
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_gated_costs_equal_the_numpy_cost_and_gate(seed):
-    rng = np.random.default_rng(seed)
-    N, M = rng.integers(1, 9, 2)
-    pa, pb = rng.uniform(0, 2, (N, 2)), rng.uniform(0, 2, (M, 2))
-    Ca, Cb = _covs(rng, N), _covs(rng, M)
-    Ca[0] = 0.0  # a degenerate pair covariance only if both are zero: det floored at 1e-18
-    Cb[0] = 0.0
-    ca, cb = rng.integers(0, 2, N), rng.integers(0, 2, M)
-    cost, adm = gated_costs(pa, Ca, ca, pb, Cb, cb, gate_chi2=13.8, gate_m=0.8)
-    d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
-    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
-    ref_adm = (d2 <= 13.8) & (dist <= 0.8) & (ca[:, None] == cb[None, :])
-    np.testing.assert_allclose(cost, d2 + logdet, rtol=1e-12, atol=1e-12)
-    assert np.array_equal(adm, ref_adm)
-    assert adm.any() or not ref_adm.any()
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -313,38 +313,3 @@ def test_compiled_tracker_equals_the_imm_spec(monkeypatch):
         d = a.state - b.state
         d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
         assert np.abs(d).max() <= 1e-9 and np.abs(a.cov - b.cov).max() <= 1e-9
-
-
-def test_yaw_gate_kernel_equals_the_scalar_gate():
-    """`tracking_kernel.yaw_gate` = the yaw gate per pair: nu = wrap(yaw_d - x_yaw) (the kernels'
-    `wrap_angle`, as the tracker's scalar gate used it), within iff
-    nu^2 / (P_yaw + yaw_var_d) <= gate (numpy's division: a zero variance gives inf / NaN, beyond);
-    no yaw where the detection's yaw is not valid."""
-    from central_layer import tracking_kernel as tk
-
-    rng = np.random.default_rng(3)
-    K, D = 6, 8
-    x = rng.normal(size=(K, 5)) * 3.0
-    P = np.zeros((K, 5, 5))
-    P[:, 2, 2] = rng.uniform(0.01, 0.5, K)
-    P[0, 2, 2] = 0.0
-    yaw, yaw_var = rng.uniform(-np.pi, np.pi, D), rng.uniform(0.01, 0.3, D)
-    yaw_var[0] = 0.0  # with P[0] = 0: 0 / 0 or x / 0
-    valid = rng.random(D) < 0.8
-    valid[0] = True
-    rows = np.array([0, 0, 1, 2, 3, 4, 5, 5], np.int64)
-    cols = np.arange(D, dtype=np.int64)
-    nu, state = np.empty(D), np.empty(D, np.int64)
-    tk.yaw_gate(x, P, rows, yaw, yaw_var, valid, cols, 9.0, nu, state)
-    for n in range(D):
-        r, d = rows[n], cols[n]
-        if not valid[d]:
-            assert state[n] == tk.YAW_NONE
-            continue
-        ref_nu = tk.wrap_angle(yaw.item(d) - x.item(r, 2))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            within = np.float64(ref_nu * ref_nu) / (P[r, 2, 2] + yaw_var[d]) <= 9.0
-        assert nu[n] == ref_nu
-        assert state[n] == (tk.YAW_WITHIN if within else tk.YAW_BEYOND)
-    assert state[0] == tk.YAW_BEYOND and set(state.tolist()) == {tk.YAW_NONE, tk.YAW_WITHIN, tk.YAW_BEYOND}
-

@@ -4,16 +4,8 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from edge_node.backproject import backproject_gaussians, project
 from edge_node.pose import mle
-from edge_node.pose.anthropometry import (
-    bone_lengths_from_stature,
-    bone_sigma,
-    joint_height_prior,
-    stride_templates,
-)
 from edge_node.pose.yaw import torso_yaw, yaw_map
-from schemas.config.sensors import CameraConfig
 from tests.pose_cases import instance as _instance
 from tests.pose_cases import projection_cases as _projection_cases
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from central_layer import ekf, imm, tracking_kernel
-from central_layer.association import cluster_across_nodes, cluster_rows
+from central_layer.association import cluster_across_nodes, cluster_rows, gated_costs
 from central_layer.planning import qp_kernel, safety_kernel
 from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF
 from central_layer.planning.prediction import predict_cvtr
@@ -33,7 +33,7 @@ from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import CameraConfig
 from schemas.geometry import footprint_border_points
-from tests.fusion_cases import crowded_scene, scene
+from tests.fusion_cases import covs, crowded_scene, scene
 from tests.pose_cases import instance, projection_cases
 from tests.reference import (
     backproject_spec,
@@ -425,13 +425,14 @@ def _angles():
 
 def _check_wrap(got, want, case):
     assert np.all(got > -np.pi) and np.all(got <= np.pi)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got, ekf.wrap_angle(case), rtol=0, atol=1e-12)  # the numpy EKF's wrap
 
 
 WRAP = Pair(
     "central_layer.tracking_kernel.wrap_angle",
     lambda a: np.array([tracking_kernel.wrap_angle(float(v)) for v in a]),
-    ekf.wrap_angle,
+    imm_spec.wrap_angle,
     _check_wrap,
     (("pi-multiples-and-random", _angles),),
 )
@@ -485,7 +486,8 @@ def _measurements(rng, xs, no_yaw):
     """[x, y, yaw] measurements near model 0 of each track (yaw innovations across the wrap),
     per model (K, M, 3); rows no_yaw: position only (each model's own yaw, R_yaw = 1e8)."""
     K, M = xs.shape[:2]
-    z = np.column_stack([xs[:, 0, :2] + rng.normal(0, 0.15, (K, 2)), ekf.wrap_angle(xs[:, 0, 2] + rng.normal(0, 0.4, K))])
+    z = np.column_stack([xs[:, 0, :2] + rng.normal(0, 0.15, (K, 2)),
+                         ekf.wrap_angle(xs[:, 0, 2] + rng.normal(0, 0.4, K))])
     z[4, 2] = -xs[4, 0, 2]  # near +-pi on the other side of the wrap
     zj = np.repeat(z[:, None, :], M, axis=1)
     zj[no_yaw, :, 2] = xs[no_yaw, :, 2]
@@ -538,7 +540,8 @@ def _check_update(got, want, case):
     rng, D = np.random.default_rng(99), 15
     perm = rng.permutation(D)[:12]
     pos, pos_cov, yaw, yaw_var = rng.normal(size=(D, 2)), np.tile(np.eye(2), (D, 1, 1)), rng.normal(size=D), np.ones(D)
-    pos[perm], pos_cov[perm], yaw[perm], yaw_var[perm] = z[:, :2], R[:, :2, :2], z[:, 2], np.where(no_yaw, 1.0, R[:, 2, 2])
+    pos[perm], pos_cov[perm], yaw[perm] = z[:, :2], R[:, :2, :2], z[:, 2]
+    yaw_var[perm] = np.where(no_yaw, 1.0, R[:, 2, 2])
     out = imm.update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, perm, ~no_yaw, 1.0e8)
     for a, b in zip(out, got):
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
@@ -574,6 +577,73 @@ COMBINE = Pair(
 )
 
 
+def _yaw_gate_case(seed: int, D: int):
+    """K = 6 tracks, D pairs; pair 0: zero variances (0 / 0 or x / 0: beyond), some invalid yaws."""
+    rng = np.random.default_rng(seed)
+    K = 6
+    x = rng.normal(size=(K, 5)) * 3.0
+    P = np.zeros((K, 5, 5))
+    P[:, 2, 2] = rng.uniform(0.01, 0.5, K)
+    P[0, 2, 2] = 0.0
+    yaw, yaw_var = rng.uniform(-np.pi, np.pi, D), rng.uniform(0.01, 0.3, D)
+    yaw_var[0] = 0.0
+    valid = rng.random(D) < 0.8
+    valid[0] = True
+    rows = np.sort(np.concatenate([[0, 0], rng.integers(0, K, D - 2)])).astype(np.int64)
+    if D == 8:  # the former test's pairs
+        rows = np.array([0, 0, 1, 2, 3, 4, 5, 5], np.int64)
+    return x, P, rows, yaw, yaw_var, valid, np.arange(D, dtype=np.int64), 9.0
+
+
+def _yaw_gate_kernel(case):
+    n = case[2].shape[0]
+    nu, state = np.empty(n), np.empty(n, np.int64)
+    tracking_kernel.yaw_gate(*case, nu, state)
+    return nu, state
+
+
+def _check_yaw_gate(got, want, case):
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert (imm_spec.YAW_NONE, imm_spec.YAW_WITHIN, imm_spec.YAW_BEYOND) == (
+        tracking_kernel.YAW_NONE, tracking_kernel.YAW_WITHIN, tracking_kernel.YAW_BEYOND)
+    assert got[1][0] == tracking_kernel.YAW_BEYOND
+
+
+YAW_GATE = Pair(
+    "central_layer.tracking_kernel.yaw_gate",
+    _yaw_gate_kernel,
+    lambda c: imm_spec.yaw_gate(*c),
+    _check_yaw_gate,
+    (("8-pairs-zero-variance", functools.partial(_yaw_gate_case, 3, 8)),
+     ("30-pairs", functools.partial(_yaw_gate_case, 4, 30))),
+)
+
+
+def _gated_case(seed: int):
+    rng = np.random.default_rng(seed)
+    N, M = rng.integers(1, 9, 2)
+    pa, pb = rng.uniform(0, 2, (N, 2)), rng.uniform(0, 2, (M, 2))
+    Ca, Cb = covs(rng, N), covs(rng, M)
+    Ca[0] = 0.0  # a degenerate pair covariance only if both are zero: det floored at 1e-18
+    Cb[0] = 0.0
+    return pa, Ca, rng.integers(0, 2, N), pb, Cb, rng.integers(0, 2, M), 13.8, 0.8
+
+
+def _check_gated(got, want, case):
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+GATED = Pair(
+    "central_layer.fusion_kernel.gated_costs",
+    lambda c: gated_costs(*c[:6], gate_chi2=c[6], gate_m=c[7]),
+    lambda c: fusion_kernel_spec.gated_costs(*c),
+    _check_gated,
+    tuple((f"degenerate-pair-seed{s}", functools.partial(_gated_case, s)) for s in range(5)),
+)
+
+
 # ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
 def _clustering_case(seed: int):
     rng = np.random.default_rng(seed)
@@ -596,7 +666,8 @@ def _check_clustering(got, want, case):
     if case[1] is not None:  # the list form: every detection once, at most one per node per cluster, classes agree
         pos, cov, cls = case[1]
         cl = cluster_across_nodes(pos, cov, cls, gate_chi2=13.8, gate_m=0.8)
-        assert sorted(m for c in cl for m in c) == sorted((k, i) for k in range(len(pos)) for i in range(pos[k].shape[0]))
+        every = sorted((k, i) for k in range(len(pos)) for i in range(pos[k].shape[0]))
+        assert sorted(m for c in cl for m in c) == every
         for c in cl:
             assert len({k for k, _ in c}) == len(c)
             assert len({int(cls[k][i]) for k, i in c}) == 1
@@ -794,7 +865,8 @@ FIRST_SAFE = Pair(
 )
 
 
-PAIRS = (NEWTON, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, CLUSTERING,
+PAIRS = (NEWTON, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT,
+         UPDATE, COMBINE, YAW_GATE, GATED, CLUSTERING,
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

@@ -53,3 +53,12 @@ def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.nda
         c_cov = inv2(c_info)
         c_pos = np.einsum("nij,nj->ni", c_cov, c_infop)
     return Clusters(cid, c_pos, c_cov, c_cls)
+
+
+def gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, gate_chi2: float, gate_m: float):
+    """(cost (N, M), admissible (N, M)) of `fusion_kernel.gated_costs`: cost = d^2 + log det S of
+    `association.mahalanobis_cost` (S = C_a + C_b, det floored), admissible where d^2 <= gate_chi2,
+    |p_a - p_b| <= gate_m and the classes are equal."""
+    d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
+    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
+    return d2 + logdet, (d2 <= gate_chi2) & (dist <= gate_m) & (cls_a[:, None] == cls_b[None, :])

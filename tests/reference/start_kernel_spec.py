@@ -43,8 +43,9 @@ def project_limbs(cand: np.ndarray, m: np.ndarray, axis: np.ndarray, obs: np.nda
 
 def best_candidates(cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, axis, obs, A, w,
                     n_yaw) -> np.ndarray:
-    """Steps 2-3 of `initial_pose` with numpy broadcasting over (P, Y, G, 17, 3) (the specification of
-    `start_kernel.best_candidates`, with the arguments of `mle._best_candidate_compiled`). cen (P, 2), st (P,), view_* (V, ...), d (V, 17, 3) ray axes,
+    """Steps 2-3 of `initial_pose` with numpy broadcasting over (P, Y, G, 17, 3) (the specification
+    of `start_kernel.best_candidates`, with the arguments of `mle._best_candidate_compiled`).
+    cen (P, 2), st (P,), view_* (V, ...), d (V, 17, 3) ray axes,
     wsum (P, 17) valid views per joint, lm / lv (P, 17, 3) / (P, 17) LiDAR means used where no view
     saw the joint, m / axis (P, 17, 3) fused means and ray axes, obs (P, 17), A (P, 17, 3, 3),
     w (P, B) bone weights -> start (P, 17, 3)."""

@@ -195,3 +195,27 @@ def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
     mu = c * np.exp(logl)
     mu = np.maximum(mu / mu.sum(axis=1, keepdims=True), _MU_FLOOR)
     return x1.reshape(K, M, 5), P1.reshape(K, M, 5, 5), mu / mu.sum(axis=1, keepdims=True)
+
+
+# ------------------------------------------------ scalar helpers and the measurement gate
+def wrap_angle(a) -> np.ndarray:
+    """Angles wrapped to (-pi, pi] as `tracking_kernel.wrap_angle`: an angle already in (-pi, pi] as
+    it is, else w = ((a + pi) mod 2 pi) - pi with -pi -> pi (`ekf.wrap_angle`)."""
+    a = np.asarray(a, dtype=float)
+    return np.where((a > -np.pi) & (a <= np.pi), a, ekf.wrap_angle(a))
+
+
+# `tracking_kernel.yaw_gate` outcomes
+YAW_NONE, YAW_WITHIN, YAW_BEYOND = 0, 1, 2
+
+
+def yaw_gate(x, P, rows, yaw, yaw_var, yaw_valid, cols, gate_chi2):
+    """The yaw gate of the (track rows[n], detection cols[n]) pairs -> (nu (k,), state (k,)):
+    nu = wrap(yaw_d - x_yaw), state YAW_WITHIN if nu^2 / (P_yaw,yaw + yaw_var_d) <= gate_chi2 else
+    YAW_BEYOND (a zero variance divides to inf / NaN: beyond); nu = 0, YAW_NONE where the
+    detection has no valid yaw (`tracking_kernel.yaw_gate`)."""
+    ok = np.asarray(yaw_valid, bool)[cols]
+    nu = np.where(ok, wrap_angle(yaw[cols] - x[rows, 2]), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        within = nu * nu / (P[rows, 2, 2] + yaw_var[cols]) <= gate_chi2
+    return nu, np.where(ok, np.where(within, YAW_WITHIN, YAW_BEYOND), YAW_NONE).astype(np.int64)
