@@ -95,37 +95,6 @@ def test_torso_yaw_of_a_rotated_template():
     np.testing.assert_allclose(var2, np.pi**2)
 
 
-def test_block_cholesky_solves_the_damped_newton_system():
-    """mle_kernel.factor / solve on eq. 7's Hessian equal a dense solve, and a Hessian that is
-    not positive definite is reported as such."""
-    from edge_node.pose import mle_kernel as K
-
-    rng = np.random.default_rng(5)
-    S = mle._S
-    st = [S[k] for k in ("joint_at", "comp_ptr", "col_ptr", "ent_row", "upd_ptr", "upd_a", "upd_b", "upd_t", "bone_ent")]
-    for _ in range(3):
-        _, args = _instance(rng, n_views=2, lidar=True)
-        prob = _problem(args)
-        x = args["init"].reshape(1, -1) + rng.normal(0, 0.03, (1, 51))
-        _, g, H = prob.derivatives(x, False)
-        D, M, gk = np.empty((17, 3, 3)), np.empty((len(mle.BONES), 3, 3)), np.empty((17, 3))
-        K.derivatives(x.reshape(17, 3), np.ascontiguousarray(2 * prob.A[0]), prob.m[0].reshape(17, 3), float(prob.k[0]),
-                      prob.l[0].copy(), prob.w2[0].copy(), mle._IA64, mle._IB64, False, D, M, gk)
-        np.testing.assert_allclose(gk.reshape(-1), g[0], rtol=1e-10, atol=1e-10 * np.abs(g).max())
-        lam = 0.3
-        Ld, Lo = np.empty((17, 3, 3)), np.empty((len(S["ent_row"]), 3, 3))
-        assert K.factor(D, M, 1.0, lam, 0.0, 0, 17, st[0], *st[2:], Ld, Lo)
-        b = rng.normal(size=51)
-        y = np.ascontiguousarray(b.reshape(17, 3)[S["joint_at"]])
-        K.solve(Ld, Lo, 0, 17, S["col_ptr"], S["ent_row"], y)
-        xs = np.empty((17, 3))
-        xs[S["joint_at"]] = y
-        Hd = H[0] + lam * np.diag(np.diag(H[0]))
-        np.testing.assert_allclose(xs.reshape(-1), np.linalg.solve(Hd, b), rtol=1e-8, atol=1e-10)
-        # an indefinite matrix (negated) fails the factorisation
-        assert not K.factor(-D, -M, 1.0, 0.0, 0.0, 0, 17, st[0], *st[2:], Ld, Lo)
-
-
 def test_elimination_structure_has_fill_only_where_needed():
     """Leaves first: every bone's block is in the factor, no fill outside the torso cycle."""
     from edge_node.pose.mle_kernel import elimination_structure

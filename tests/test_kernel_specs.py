@@ -237,6 +237,105 @@ RAY_AXIS = Pair(
 )
 
 
+_S = mle._S
+_S_FACTOR = [_S[k] for k in ("joint_at", "col_ptr", "ent_row", "upd_ptr", "upd_a", "upd_b", "upd_t", "bone_ent")]
+
+
+def _person_problem(k: int, compressed: bool):
+    """One person's eq.-7 problem (the solver's instance k) and a point x (51,) near its start, or
+    with compressed True a start shrunk to 0.3 of its size (compressed bones: r < 0)."""
+    a = _SOLVER(k)[0]
+    q = mle.quadratic_data(a["view_mean"], a["view_cov"], a["view_valid"], a["view_person"], 1, a["lidar_mean"],
+                           a["lidar_cov"], a["lidar_valid"])
+    prob = mle._Problem(q, a["bone_lengths"], a["bone_sigma"], a["init"], 0.5)
+    rng = np.random.default_rng(50 + k)
+    x = a["init"][0]
+    if compressed:
+        x = x.mean(axis=0) + 0.3 * (x - x.mean(axis=0))
+    return prob, (x + rng.normal(0, 0.03, x.shape)).reshape(-1)
+
+
+def _dense_hessian(D, M):
+    """H (51, 51) of the kernel's blocks: D_j on the diagonal, -M_b on the bone blocks (a, b), (b, a)."""
+    H = np.zeros((17, 3, 17, 3))
+    for j in range(17):
+        H[j, :, j, :] = D[j]
+    for b, (i, j) in enumerate(mle.BONES):
+        H[i, :, j, :] = H[j, :, i, :] = -M[b]
+    return H.reshape(51, 51)
+
+
+def _derivatives_kernel(case):
+    prob, x, exact = case
+    D, M, g = np.empty((17, 3, 3)), np.empty((len(mle.BONES), 3, 3)), np.empty((17, 3))
+    cost = mle_kernel.derivatives(x.reshape(17, 3), np.ascontiguousarray(2 * prob.A[0]), prob.m[0].reshape(17, 3),
+                                  float(prob.k[0]), prob.l[0].copy(), prob.w2[0].copy(), mle._IA64, mle._IB64, exact,
+                                  D, M, g)
+    return cost, g.reshape(-1), _dense_hessian(D, M)
+
+
+def _check_derivatives(got, want, case):
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-10, atol=1e-10 * np.abs(want[1]).max())
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-10, atol=1e-10 * np.abs(want[2]).max())
+
+
+DERIVATIVES = Pair(
+    "edge_node.pose.mle_kernel.derivatives",
+    _derivatives_kernel,
+    lambda c: mle_kernel_spec.derivatives(*c),
+    _check_derivatives,
+    tuple((f"inst{k}-{'compressed' if cp else 'start'}-{'exact' if ex else 'guarded'}",
+           functools.partial(lambda k, cp, ex: (*_person_problem(k, cp), ex), k, cp, ex))
+          for k in (0, 1, 2) for cp in (False, True) for ex in (True, False)),
+)
+
+
+def _solve_case(k: int, lam: float, sign: float):
+    """The damped system (sign H + lam diag(sign H)) delta = b of instance k's guarded Hessian;
+    sign -1: negated (not positive definite: the factorisation must report it)."""
+    prob, x = _person_problem(k, False)
+    case = _derivatives_kernel((prob, x, False))
+    return sign * case[2], lam, np.random.default_rng(60 + k).normal(size=51)
+
+
+def _blocks(H):
+    """The kernel's blocks (D (17, 3, 3), M (B, 3, 3)) of a dense eq.-7 Hessian H (51, 51)."""
+    H4 = H.reshape(17, 3, 17, 3)
+    D = np.ascontiguousarray(np.stack([H4[j, :, j, :] for j in range(17)]))
+    M = np.ascontiguousarray(np.stack([-H4[i, :, j, :] for i, j in mle.BONES]))
+    return D, M
+
+
+def _factor_solve_kernel(case):
+    H, lam, b = case
+    D, M = _blocks(H)
+    Ld, Lo = np.empty((17, 3, 3)), np.empty((len(_S["ent_row"]), 3, 3))
+    if not mle_kernel.factor(D, M, 1.0, lam, 0.0, 0, 17, *_S_FACTOR, Ld, Lo):
+        return False, None
+    y = np.ascontiguousarray(b.reshape(17, 3)[_S["joint_at"]])
+    mle_kernel.solve(Ld, Lo, 0, 17, _S["col_ptr"], _S["ent_row"], y)
+    xs = np.empty((17, 3))
+    xs[_S["joint_at"]] = y
+    return True, xs.reshape(-1)
+
+
+def _check_factor_solve(got, want, case):
+    assert got[0] == want[0]
+    if want[0]:
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-8, atol=1e-10)
+
+
+FACTOR_SOLVE = Pair(
+    "edge_node.pose.mle_kernel.factor",
+    _factor_solve_kernel,
+    lambda c: mle_kernel_spec.damped_solve(*c),
+    _check_factor_solve,
+    tuple((f"inst{k}-lam{lam}", functools.partial(_solve_case, k, lam, 1.0)) for k in (0, 1, 2) for lam in (0.0, 0.3))
+    + (("not-positive-definite", functools.partial(_solve_case, 0, 0.0, -1.0)),),
+)
+
+
 # ---------------------------------------------------------------- edge_node.pose.start_kernel.best_candidates
 _STARTS = _stream(8, 6, lambda rng, k: instance(rng, n_views=1 + k % 2, drop=0.2, lidar=k % 2 == 0)[1])
 _START_KEYS = ("view_mean", "view_cov", "view_valid", "view_person", "n_persons", "lidar_mean", "lidar_cov",
@@ -865,9 +964,11 @@ FIRST_SAFE = Pair(
 )
 
 
-PAIRS = (NEWTON, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START, BACKPROJECT, CLUSTER, TRANSITION, WRAP, PREDICT,
-         UPDATE, COMBINE, YAW_GATE, GATED, CLUSTERING,
-         ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)
+PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START,  # edge_node.pose
+         BACKPROJECT, CLUSTER,                                                                     # edge_node
+         TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
+         GATED, CLUSTERING,                                                                        # fusion_kernel
+         ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 
 

@@ -283,3 +283,23 @@ def centred_form(A, b, c, observed, init, w_unobserved):
     k = c + np.sum(np.where(un, w_unobserved * np.sum(init * init, axis=-1), 0.0), axis=1)
     m = np.linalg.solve(A1, b1[..., None])[..., 0]
     return A1, m, k - np.einsum("pja,pja->p", b1, m)
+
+
+# ------------------------------------------------------------- one person's derivatives and damped solve
+def derivatives(prob: _Problem, x: np.ndarray, exact: bool):
+    """(cost, grad (51,), Hessian (51, 51)) of eq. 7 for one person at x (51,)
+    (`mle_kernel.derivatives`; the dense form `mle._Problem.derivatives`: exact, or the compressed
+    bones' negative transverse curvature clipped to 0)."""
+    c, g, H = prob.derivatives(np.asarray(x, float).reshape(1, -1), exact)
+    return float(c[0]), g[0], H[0]
+
+
+def damped_solve(H: np.ndarray, lam: float, b: np.ndarray):
+    """(positive definite, delta (51,) or None) of (H + lam diag(H)) delta = b (`mle_kernel.factor`
+    and `solve`): the Cholesky test of the damped matrix, then its solve."""
+    Hd = H + lam * np.diag(np.diag(H))
+    try:
+        L = np.linalg.cholesky(Hd)
+    except np.linalg.LinAlgError:
+        return False, None
+    return True, np.linalg.solve(L.T, np.linalg.solve(L, b))
