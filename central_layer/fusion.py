@@ -78,13 +78,6 @@ class FusionParams:
         )
 
 
-def _floor_cov(C: np.ndarray, sigma: float) -> np.ndarray:
-    """Symmetrise and add sigma^2 I: a noise floor (m^2) that keeps covariances positive definite
-    (numpy reference of `fusion_kernel.detection_rows`, which `fuse_frames` uses)."""
-    C = 0.5 * (C + np.swapaxes(C, -1, -2))
-    return C + (sigma**2) * np.eye(C.shape[-1])
-
-
 def info_fuse(p: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Information-weighted fusion of K estimates p (K, 2), C (K, 2, 2) -> (2,), (2, 2)."""
     info = np.linalg.inv(C)

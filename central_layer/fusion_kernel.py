@@ -1,8 +1,8 @@
 """Compiled (numba) kernels of cross-node association and planar fusion, on 2x2 blocks.
 
-The same mathematics as the numpy in `association.py` (`mahalanobis_cost`), in the
+The same mathematics as the numpy in `association.py` (`mahalanobis_cost`) and in the
 specification tests/reference/fusion_kernel_spec.py (`inv2`, the information-form cluster update
-of `cluster_rows`) and in `fusion.py` (`_floor_cov`), operation for operation, and the
+of `cluster_rows`, the covariance floor of `detection_rows`), operation for operation, and the
 per-cluster sums and selections of `fusion.fuse_frames` (their numpy forms are the references of
 tests/test_cl_fusion_kernel.py). Arrays (float64 unless
 said, C-contiguous); n detections (rows), N clusters:
@@ -110,7 +110,7 @@ def detection_rows(pose, pose_cov, floor_var, yaw_floor_var, pos, cov, yaw, yaw_
 
     pose (n, 3) [x, y, yaw], pose_cov (n, 3, 3) -> pos (n, 2), cov (n, 2, 2), yaw (n,), yaw_var (n,):
 
-        C = (C_xy + C_xy^T) / 2 + floor_var I  (`fusion._floor_cov`),  yaw_var = C_yaw + yaw_floor_var.
+        C = (C_xy + C_xy^T) / 2 + floor_var I,  yaw_var = C_yaw + yaw_floor_var.
     """
     for n in range(pose.shape[0]):
         pos[n, 0] = pose[n, 0]

@@ -11,9 +11,9 @@ from central_layer.association import (
     cluster_rows,
     gated_assignment,
 )
-from central_layer.fusion import _floor_cov
 from tests.fusion_cases import covs as _covs
 from tests.fusion_cases import crowded_scene
+from tests.reference.fusion_kernel_spec import floor_cov as _floor_cov
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -28,18 +28,6 @@ def test_gated_assignment_keeps_exactly_the_admissible_optimal_pairs(seed):
     assert a.pairs.tolist() == np.stack([r[ok], c[ok]], 1).tolist()
     assert a.unmatched_rows.tolist() == sorted(set(range(N)) - set(r[ok].tolist()))
     assert a.unmatched_cols.tolist() == sorted(set(range(M)) - set(c[ok].tolist()))
-
-
-def test_detection_rows_floor_the_covariances():
-    rng = np.random.default_rng(0)
-    n = 7
-    pose = rng.normal(size=(n, 3))
-    pose_cov = rng.normal(size=(n, 3, 3))
-    pos, cov, yaw, yv = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
-    K.detection_rows(pose, pose_cov, 0.04**2, 0.08**2, pos, cov, yaw, yv)
-    assert np.array_equal(pos, pose[:, :2]) and np.array_equal(yaw, pose[:, 2])
-    np.testing.assert_allclose(cov, _floor_cov(pose_cov[:, :2, :2], 0.04), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(yv, pose_cov[:, 2, 2] + 0.08**2, rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from central_layer import ekf, imm, tracking_kernel
+from central_layer import ekf, fusion_kernel, imm, tracking_kernel
 from central_layer.association import cluster_across_nodes, cluster_rows, gated_costs
 from central_layer.planning import qp_kernel, safety_kernel
 from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF
@@ -743,6 +743,40 @@ GATED = Pair(
 )
 
 
+def _detections(seed: int, n: int, symmetric: bool):
+    """Node detections pose (n, 3), pose_cov (n, 3, 3) (random: not symmetric unless asked) and the floors."""
+    rng = np.random.default_rng(seed)
+    pose, cov = rng.normal(size=(n, 3)), rng.normal(size=(n, 3, 3))
+    if symmetric:
+        cov = cov @ np.swapaxes(cov, 1, 2)
+    return pose, cov, 0.04**2, 0.08**2
+
+
+def _detection_rows_kernel(case):
+    pose, pose_cov, fv, yfv = case
+    n = pose.shape[0]
+    pos, cov, yaw, yv = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
+    fusion_kernel.detection_rows(pose, pose_cov, fv, yfv, pos, cov, yaw, yv)
+    return pos, cov, yaw, yv
+
+
+def _check_detection_rows(got, want, case):
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    np.testing.assert_allclose(got[1], fusion_kernel_spec.floor_cov(case[1][:, :2, :2], 0.04), rtol=0, atol=1e-15)
+
+
+DETECTION_ROWS = Pair(
+    "central_layer.fusion_kernel.detection_rows",
+    _detection_rows_kernel,
+    lambda c: fusion_kernel_spec.detection_rows(*c),
+    _check_detection_rows,
+    (("unsymmetric", functools.partial(_detections, 0, 7, False)),
+     ("symmetric", functools.partial(_detections, 1, 12, True)),
+     ("none", functools.partial(_detections, 2, 0, True))),
+)
+
+
 # ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
 def _clustering_case(seed: int):
     rng = np.random.default_rng(seed)
@@ -967,7 +1001,7 @@ FIRST_SAFE = Pair(
 PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START,  # edge_node.pose
          BACKPROJECT, CLUSTER,                                                                     # edge_node
          TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
-         GATED, CLUSTERING,                                                                        # fusion_kernel
+         GATED, DETECTION_ROWS, CLUSTERING,                                                        # fusion_kernel
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

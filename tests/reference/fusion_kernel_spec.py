@@ -62,3 +62,18 @@ def gated_costs(pa, Ca, cls_a, pb, Cb, cls_b, gate_chi2: float, gate_m: float):
     d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
     dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
     return d2 + logdet, (d2 <= gate_chi2) & (dist <= gate_m) & (cls_a[:, None] == cls_b[None, :])
+
+
+def floor_cov(C: np.ndarray, sigma: float) -> np.ndarray:
+    """Symmetrise and add sigma^2 I: C' = (C + C^T) / 2 + sigma^2 I (..., k, k), the noise floor
+    (m^2) that keeps the detections' covariances positive definite."""
+    C = 0.5 * (C + np.swapaxes(C, -1, -2))
+    return C + (sigma**2) * np.eye(C.shape[-1])
+
+
+def detection_rows(pose, pose_cov, floor_var: float, yaw_floor_var: float):
+    """(pos (n, 2), cov (n, 2, 2), yaw (n,), yaw_var (n,)) of node detections pose (n, 3) [x, y, yaw],
+    pose_cov (n, 3, 3) (`fusion_kernel.detection_rows`): cov = floor_cov(C_xy, sqrt(floor_var)),
+    yaw_var = C_yaw,yaw + yaw_floor_var."""
+    C = 0.5 * (pose_cov[:, :2, :2] + np.swapaxes(pose_cov[:, :2, :2], -1, -2)) + floor_var * np.eye(2)
+    return pose[:, :2].copy(), C, pose[:, 2].copy(), pose_cov[:, 2, 2] + yaw_floor_var
