@@ -192,36 +192,6 @@ def test_disjoint_pairs_are_the_admissible_part_of_the_assignment(seed):
         assert K.disjoint_pairs(adm, rows, cols) == -1
 
 
-def test_skeleton_poses_equal_the_hip_midpoint_and_the_edge_yaw():
-    """`skeleton_poses` against numpy: the hip midpoint and `yaw_of_map` (the edge node's torso yaw)
-    with the all-joints map; non-finite skeletons or Cov_F give the zeroed skeleton's pose."""
-    from edge_node.pose.yaw import ALL_VALID_MAP, yaw_of_map
-    from schemas.skeleton import L_HIP, R_HIP
-
-    rng = np.random.default_rng(3)
-    Q = 9
-    joints = rng.normal(size=(Q, 17, 3))
-    joints[1] = 0.0  # degenerate torso: F = 0, not usable
-    A = rng.normal(size=(Q, 2, 2)) * 0.1
-    cov = A @ np.swapaxes(A, 1, 2)
-    cov[2] *= 1e-12  # variance clipped at 1e-6
-    cov[3] *= 1e6  # ... and at pi^2
-    joints[4, 7, 1] = np.nan
-    cov[5, 0, 1] = np.inf
-    L = np.repeat(ALL_VALID_MAP[None], Q, 0)
-    for has_cov in (True, False):
-        finite, pos, yaw, var = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
-        K.skeleton_poses(joints, has_cov, cov, np.array(ALL_VALID_MAP), L_HIP, R_HIP, finite, pos, yaw, var)
-        fin = np.isfinite(joints).all(axis=(1, 2)) & (np.isfinite(cov).all(axis=(1, 2)) | (not has_cov))
-        assert finite.tolist() == fin.tolist()
-        zj = np.where(fin[:, None, None], joints, 0.0)
-        ref_y, ref_v = yaw_of_map(L, zj, np.where(fin[:, None, None], cov, 1.0) if has_cov else None)
-        np.testing.assert_allclose(pos, 0.5 * (zj[:, L_HIP, :2] + zj[:, R_HIP, :2]), rtol=0, atol=0)
-        np.testing.assert_allclose(yaw, ref_y, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(var, ref_v, rtol=1e-10, atol=0)
-    assert var[1] == np.pi**2 and yaw[1] == 0.0
-
-
 def test_crowded_clustering_takes_the_assignment(monkeypatch):
     """Objects closer than the gate: competing pairs go back to `linear_sum_assignment` (the kernel
     merges only nodes with disjoint admissible pairs; these scenes are cases of the clustering's

@@ -28,11 +28,13 @@ from edge_node.backproject import backproject_gaussians
 from edge_node.camera import CameraGeometry
 from edge_node.lidar.cluster import _components
 from edge_node.pose import mle, mle_kernel
+from edge_node.pose.yaw import ALL_VALID_MAP
 from schemas import kinematics as kin
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import CameraConfig
 from schemas.geometry import footprint_border_points
+from schemas.skeleton import L_HIP, R_HIP
 from tests.fusion_cases import covs, crowded_scene, scene
 from tests.pose_cases import instance, projection_cases
 from tests.reference import (
@@ -777,6 +779,46 @@ DETECTION_ROWS = Pair(
 )
 
 
+def _skeletons(has_cov: bool):
+    """9 fused skeletons: a degenerate torso (F = 0, not usable), variances clipped at 1e-6 and at
+    pi^2, a NaN joint, an inf covariance."""
+    rng = np.random.default_rng(3)
+    Q = 9
+    joints = rng.normal(size=(Q, 17, 3))
+    joints[1] = 0.0
+    A = rng.normal(size=(Q, 2, 2)) * 0.1
+    cov = A @ np.swapaxes(A, 1, 2)
+    cov[2] *= 1e-12
+    cov[3] *= 1e6
+    joints[4, 7, 1] = np.nan
+    cov[5, 0, 1] = np.inf
+    return joints, has_cov, cov, np.array(ALL_VALID_MAP), L_HIP, R_HIP
+
+
+def _skeleton_poses_kernel(case):
+    Q = case[0].shape[0]
+    out = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
+    fusion_kernel.skeleton_poses(*case, *out)
+    return out
+
+
+def _check_skeleton_poses(got, want, case):
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-10, atol=0)
+    assert got[3][1] == np.pi**2 and got[2][1] == 0.0
+
+
+SKELETON_POSES = Pair(
+    "central_layer.fusion_kernel.skeleton_poses",
+    _skeleton_poses_kernel,
+    lambda c: fusion_kernel_spec.skeleton_poses(*c),
+    _check_skeleton_poses,
+    (("with-torso-cov", functools.partial(_skeletons, True)), ("without-cov", functools.partial(_skeletons, False))),
+)
+
+
 # ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
 def _clustering_case(seed: int):
     rng = np.random.default_rng(seed)
@@ -1001,7 +1043,7 @@ FIRST_SAFE = Pair(
 PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START,  # edge_node.pose
          BACKPROJECT, CLUSTER,                                                                     # edge_node
          TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
-         GATED, DETECTION_ROWS, CLUSTERING,                                                        # fusion_kernel
+         GATED, DETECTION_ROWS, CLUSTERING, SKELETON_POSES,                                        # fusion_kernel
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

@@ -1,6 +1,9 @@
-"""Numpy specification of `central_layer.fusion_kernel`'s cross-node clustering (`detection_rows`'
-information form, `gated_costs`, `merge_node`, driven by `association.cluster_rows`): the same
-node-by-node merge with array operations instead of the kernels. Test-only.
+"""Numpy specification of `central_layer.fusion_kernel`: the detections' rows (`detection_rows`,
+`floor_cov`), the gated pair costs (`gated_costs`), the cross-node clustering (`information`,
+`merge_node`, driven by `association.cluster_rows`: the same node-by-node merge with array
+operations) and the fused skeletons' poses (`skeleton_poses`). Test-only. (The per-cluster sums
+and selections of `fuse_frames`, `cluster_table`, `merge_multiview`, `cluster_yaws`, `member_means`,
+`frame_rows`, `disjoint_pairs`, are still held to inline numpy in tests/test_cl_fusion_kernel.py.)
 """
 
 from __future__ import annotations
@@ -8,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from central_layer.association import Clusters, gated_assignment, mahalanobis_cost
+from edge_node.pose.yaw import yaw_of_map
 
 
 def inv2(C: np.ndarray) -> np.ndarray:
@@ -77,3 +81,18 @@ def detection_rows(pose, pose_cov, floor_var: float, yaw_floor_var: float):
     yaw_var = C_yaw,yaw + yaw_floor_var."""
     C = 0.5 * (pose_cov[:, :2, :2] + np.swapaxes(pose_cov[:, :2, :2], -1, -2)) + floor_var * np.eye(2)
     return pose[:, :2].copy(), C, pose[:, 2].copy(), pose_cov[:, 2, 2] + yaw_floor_var
+
+
+def skeleton_poses(joints, has_cov: bool, torso_cov, F_map, hip_l: int, hip_r: int):
+    """(finite (Q,), position (Q, 2), yaw (Q,), yaw_var (Q,)) of fused skeletons joints (Q, 17, 3)
+    with torso-map covariances torso_cov (Q, 2, 2) (`fusion_kernel.skeleton_poses`): a skeleton is
+    finite if its joints (and, with has_cov, its covariance) are; a non-finite one counts as the
+    zero skeleton (covariance 1); position = the hip midpoint, yaw and its variance
+    `edge_node.pose.yaw.yaw_of_map` of the map F_map (r, 51) of every person."""
+    fin = np.isfinite(joints).all(axis=(1, 2))
+    if has_cov:
+        fin &= np.isfinite(torso_cov).all(axis=(1, 2))
+    zj = np.where(fin[:, None, None], joints, 0.0)
+    L = np.repeat(np.asarray(F_map)[None], joints.shape[0], 0)
+    yaw, var = yaw_of_map(L, zj, np.where(fin[:, None, None], torso_cov, 1.0) if has_cov else None)
+    return fin, 0.5 * (zj[:, hip_l, :2] + zj[:, hip_r, :2]), yaw, var
