@@ -76,12 +76,10 @@ def test_cluster_table_equals_the_numpy_sums_and_selections(seed):
 
 
 @pytest.mark.parametrize("with_nodes", [True, False])
-def test_merge_multiview_and_cluster_yaws_equal_numpy(with_nodes):
-    """`merge_multiview` + `cluster_yaws` against the numpy they replace in `fuse_frames`: the MLE's
-    pose and skeleton into its clusters where it is ok, its usable yaws into the circular mean
-    (added or alone), then the wrapped mean yaw and its variance; bit for bit."""
-    from central_layer.ekf import wrap_angle
-
+def test_merge_multiview_equals_numpy(with_nodes):
+    """`merge_multiview` against the numpy it replaces in `fuse_frames`: the MLE's pose and skeleton
+    into its clusters where it is ok, its usable yaws into the circular mean (added or alone); bit
+    for bit (`cluster_yaws`, the wrapped mean yaw and its variance: tests/test_kernel_specs.py)."""
     rng = np.random.default_rng(7)
     N, Q = 12, 7
     ws, wc, wsum = rng.normal(size=N), rng.normal(size=N), rng.uniform(0.5, 50, N)
@@ -114,55 +112,6 @@ def test_merge_multiview_and_cluster_yaws_equal_numpy(with_nodes):
         r_ws[c], r_wc[c], r_wsum[c] = wm * np.sin(ym), wm * np.cos(ym), wm
     for got, want in zip((out_p, out_j, out_jv, ws, wc, wsum), (r_p, r_j, r_jv, r_ws, r_wc, r_wsum)):
         assert np.array_equal(got, want)
-    out_yaw, out_yv, yaw_valid = np.arctan2(ws, wc), np.empty(N), np.empty(N, bool)
-    K.cluster_yaws(out_yaw, wsum, 1.0, out_yv, yaw_valid)
-    with np.errstate(divide="ignore"):
-        ref_yv = 1.0 / wsum
-    assert np.array_equal(out_yaw, wrap_angle(np.arctan2(ws, wc)))
-    assert yaw_valid.tolist() == (np.isfinite(ref_yv) & (ref_yv <= 1.0)).tolist()
-    assert np.array_equal(out_yv, np.where(np.isfinite(ref_yv) & (ref_yv > 0), ref_yv, 1.0))
-    assert not yaw_valid[0] and out_yv[0] == 1.0 and not yaw_valid[1]
-    # wrapping as ekf.wrap_angle does it, also at and beyond the ends
-    a = np.array([np.pi, -np.pi, 0.0, 3 * np.pi, -2.5 * np.pi, np.nextafter(-np.pi, 0.0), np.nan])
-    b = a.copy()
-    K.cluster_yaws(b, np.ones(a.size), 1.0, np.empty(a.size), np.empty(a.size, bool))
-    np.testing.assert_array_equal(b, wrap_angle(a))
-
-
-def test_frame_rows_layout():
-    n_p, n_r = np.array([2, 0, 3, 1]), np.array([1, 2, 0, 0])
-    hv = np.array([True, False, True, True])
-    n = int(n_p.sum() + n_r.sum())
-    offs, node, person = np.empty(5, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    cls, views = np.empty(n, np.int64), np.empty(n, bool)
-    K.frame_rows(n_p, n_r, hv, 0, 1, offs, cls, node, person, views)
-    assert offs.tolist() == [0, 3, 5, 8, 9]
-    assert cls.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0]
-    assert node.tolist() == [0, 0, 0, 1, 1, 2, 2, 2, 3]
-    assert person.tolist() == [0, 1, -1, -1, -1, 2, 3, 4, 5]
-    assert views.tolist() == [True] * 3 + [False] * 2 + [True] * 4
-
-
-def test_member_means_average_the_members_and_give_their_bones():
-    from edge_node.pose.anthropometry import BONE_RATIO, bone_lengths_from_stature, bone_sigma
-
-    rng = np.random.default_rng(2)
-    q_of = np.array([0, 1, -1, 1, 0, 2, -1, 1])
-    joints, stature = rng.normal(size=(8, 17, 3)), rng.uniform(1.5, 1.9, 8)
-    ratio, B = np.array(BONE_RATIO, float), len(BONE_RATIO)
-    init, st, bl, bs = np.empty((3, 17, 3)), np.empty(3), np.empty((3, B)), np.empty((3, B))
-    assert K.member_means(q_of, joints, stature, ratio, 0.05, 0.015, init, st, bl, bs)
-    for q in range(3):
-        sel = q_of == q
-        np.testing.assert_allclose(init[q], joints[sel].mean(0), rtol=1e-13, atol=1e-15)
-        np.testing.assert_allclose(st[q], stature[sel].mean(), rtol=1e-13)
-    # as the edge node's anthropometry does it, bit for bit
-    assert np.array_equal(bl, bone_lengths_from_stature(st))
-    assert np.array_equal(bs, bone_sigma(bl, 0.05, 0.015))
-    # a fused person without members: zeros, and a stature bone_lengths_from_stature rejects
-    init, st, bl, bs = np.empty((4, 17, 3)), np.empty(4), np.empty((4, B)), np.empty((4, B))
-    assert not K.member_means(q_of, joints, stature, ratio, 0.05, 0.015, init, st, bl, bs)
-    assert np.array_equal(init[3], np.zeros((17, 3))) and st[3] == 0.0
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -28,6 +28,7 @@ from edge_node.backproject import backproject_gaussians
 from edge_node.camera import CameraGeometry
 from edge_node.lidar.cluster import _components
 from edge_node.pose import mle, mle_kernel
+from edge_node.pose.anthropometry import BONE_RATIO, bone_lengths_from_stature, bone_sigma
 from edge_node.pose.yaw import ALL_VALID_MAP
 from schemas import kinematics as kin
 from schemas.config.planning import RobotConfig
@@ -819,6 +820,138 @@ SKELETON_POSES = Pair(
 )
 
 
+def _frames_layout(kind: str):
+    if kind == "mixed":
+        return np.array([2, 0, 3, 1]), np.array([1, 2, 0, 0]), np.array([True, False, True, True]), 0, 1
+    if kind == "empty-frames":
+        return np.array([0, 0, 2]), np.array([0, 0, 0]), np.array([False, True, True]), 0, 1
+    return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, bool), 0, 1
+
+
+def _frame_rows_kernel(case):
+    n_p, n_r, hv, pc, rc = case
+    n = int(n_p.sum() + n_r.sum())
+    offs, node, person = np.empty(n_p.size + 1, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    cls, views = np.empty(n, np.int64), np.empty(n, bool)
+    fusion_kernel.frame_rows(n_p.astype(np.int64), n_r.astype(np.int64), hv, pc, rc, offs, cls, node, person, views)
+    return offs, cls, node, person, views
+
+
+def _check_arrays_equal(got, want, case):
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+
+
+FRAME_ROWS = Pair(
+    "central_layer.fusion_kernel.frame_rows",
+    _frame_rows_kernel,
+    lambda c: fusion_kernel_spec.frame_rows(*c),
+    _check_arrays_equal,
+    tuple((kind, functools.partial(_frames_layout, kind)) for kind in ("mixed", "empty-frames", "no-frames")),
+)
+
+
+def _admissible(seed: int, shared: str):
+    """A random (N, M) set of disjoint admissible entries; shared 'row' / 'col': one row / column
+    gets a second one (not disjoint)."""
+    rng = np.random.default_rng(seed)
+    N, M = (int(v) for v in rng.integers(2, 9, 2))
+    adm = np.zeros((N, M), bool)
+    perm_r, perm_c = rng.permutation(N), rng.permutation(M)
+    k = int(rng.integers(1, min(N, M) + 1))
+    adm[perm_r[:k], perm_c[:k]] = True
+    if shared == "row":
+        adm[perm_r[0], (perm_c[0] + 1) % M] = True
+    elif shared == "col":
+        adm[(perm_r[0] + 1) % N, perm_c[0]] = True
+    return adm
+
+
+def _disjoint_kernel(adm):
+    rows, cols = np.empty(min(adm.shape), np.int64), np.empty(min(adm.shape), np.int64)
+    k = fusion_kernel.disjoint_pairs(adm, rows, cols)
+    return k, rows[:max(k, 0)], cols[:max(k, 0)]
+
+
+def _check_disjoint(got, want, case):
+    assert got[0] == want[0]
+    if want[0] >= 0:
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[2], want[2])
+
+
+DISJOINT_PAIRS = Pair(
+    "central_layer.fusion_kernel.disjoint_pairs",
+    _disjoint_kernel,
+    fusion_kernel_spec.disjoint_pairs,
+    _check_disjoint,
+    tuple((f"{shared}-seed{s}", functools.partial(_admissible, s, shared)) for s in range(4)
+          for shared in ("disjoint", "row", "col"))
+    + (("none-admissible", lambda: np.zeros((3, 4), bool)),),
+)
+
+
+def _yaw_sums(kind: str):
+    """Cluster yaws atan2(ws, wc) and weight sums: no information (0), too little (> yaw_var_max),
+    plenty; or angles at and beyond the ends of (-pi, pi] and a NaN."""
+    if kind == "ends":
+        a = np.array([np.pi, -np.pi, 0.0, 3 * np.pi, -2.5 * np.pi, np.nextafter(-np.pi, 0.0), np.nan])
+        return a, np.ones(a.size), 1.0
+    rng = np.random.default_rng(7)
+    wsum = rng.uniform(0.5, 50, 12)
+    wsum[0], wsum[1] = 0.0, 0.2
+    return np.arctan2(rng.normal(size=12), rng.normal(size=12)), wsum, 1.0
+
+
+def _cluster_yaws_kernel(case):
+    yaw, wsum, vmax = case
+    y, yv, ok = yaw.copy(), np.empty(yaw.size), np.empty(yaw.size, bool)
+    fusion_kernel.cluster_yaws(y, wsum, vmax, yv, ok)
+    return y, yv, ok
+
+
+CLUSTER_YAWS = Pair(
+    "central_layer.fusion_kernel.cluster_yaws",
+    _cluster_yaws_kernel,
+    lambda c: fusion_kernel_spec.cluster_yaws(*c),
+    _check_arrays_equal,
+    tuple((kind, functools.partial(_yaw_sums, kind)) for kind in ("weights", "ends")),
+)
+
+
+def _members(n_fused: int):
+    """8 node persons of 3 fused ones (-1: none); n_fused 4: a fused person without members."""
+    rng = np.random.default_rng(2)
+    q_of = np.array([0, 1, -1, 1, 0, 2, -1, 1], np.int64)
+    return q_of, rng.normal(size=(8, 17, 3)), rng.uniform(1.5, 1.9, 8), np.array(BONE_RATIO, float), 0.05, 0.015, n_fused
+
+
+def _member_means_kernel(case):
+    q_of, joints, stature, ratio, frac, smin, Q = case
+    B = ratio.size
+    init, st, bl, bs = np.empty((Q, 17, 3)), np.empty(Q), np.empty((Q, B)), np.empty((Q, B))
+    ok = fusion_kernel.member_means(q_of, joints, stature, ratio, frac, smin, init, st, bl, bs)
+    return ok, init, st, bl, bs
+
+
+def _check_member_means(got, want, case):
+    assert got[0] == want[0]
+    for g, w in zip(got[1:], want[1:]):
+        np.testing.assert_allclose(g, w, rtol=1e-13, atol=1e-15)
+    if got[0]:  # as the edge node's anthropometry does it, bit for bit
+        np.testing.assert_array_equal(got[3], bone_lengths_from_stature(got[2]))
+        np.testing.assert_array_equal(got[4], bone_sigma(got[3], 0.05, 0.015))
+
+
+MEMBER_MEANS = Pair(
+    "central_layer.fusion_kernel.member_means",
+    _member_means_kernel,
+    lambda c: fusion_kernel_spec.member_means(*c),
+    _check_member_means,
+    (("three-fused", functools.partial(_members, 3)), ("one-without-members", functools.partial(_members, 4))),
+)
+
+
 # ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
 def _clustering_case(seed: int):
     rng = np.random.default_rng(seed)
@@ -1043,7 +1176,8 @@ FIRST_SAFE = Pair(
 PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, RAY_AXIS, START,  # edge_node.pose
          BACKPROJECT, CLUSTER,                                                                     # edge_node
          TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
-         GATED, DETECTION_ROWS, CLUSTERING, SKELETON_POSES,                                        # fusion_kernel
+         GATED, DETECTION_ROWS, CLUSTERING, SKELETON_POSES, FRAME_ROWS, DISJOINT_PAIRS,           # fusion_kernel
+         CLUSTER_YAWS, MEMBER_MEANS,
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

@@ -1,9 +1,10 @@
 """Numpy specification of `central_layer.fusion_kernel`: the detections' rows (`detection_rows`,
 `floor_cov`), the gated pair costs (`gated_costs`), the cross-node clustering (`information`,
 `merge_node`, driven by `association.cluster_rows`: the same node-by-node merge with array
-operations) and the fused skeletons' poses (`skeleton_poses`). Test-only. (The per-cluster sums
-and selections of `fuse_frames`, `cluster_table`, `merge_multiview`, `cluster_yaws`, `member_means`,
-`frame_rows`, `disjoint_pairs`, are still held to inline numpy in tests/test_cl_fusion_kernel.py.)
+operations), the rows' layout (`frame_rows`), the disjoint-pair shortcut (`disjoint_pairs`), the
+clusters' yaws (`cluster_yaws`), the fused persons' member means (`member_means`) and the fused
+skeletons' poses (`skeleton_poses`). Test-only. (`cluster_table`, `merge_multiview` and
+`disjoint_track_pairs` are still held to inline numpy in tests/test_cl_fusion_kernel.py.)
 """
 
 from __future__ import annotations
@@ -96,3 +97,50 @@ def skeleton_poses(joints, has_cov: bool, torso_cov, F_map, hip_l: int, hip_r: i
     L = np.repeat(np.asarray(F_map)[None], joints.shape[0], 0)
     yaw, var = yaw_of_map(L, zj, np.where(fin[:, None, None], torso_cov, 1.0) if has_cov else None)
     return fin, 0.5 * (zj[:, hip_l, :2] + zj[:, hip_r, :2]), yaw, var
+
+
+def frame_rows(n_persons, n_robots, has_views, person_cls: int, robot_cls: int):
+    """The row layout of K frames (`fusion_kernel.frame_rows`): frame by frame its persons, then
+    its robots -> offs (K + 1,) the first row of each frame, and per row: cls, node (its frame),
+    person (its index among all persons in frame order, -1 for robots), row_views (its frame's)."""
+    n_persons, n_robots = np.asarray(n_persons, np.int64), np.asarray(n_robots, np.int64)
+    size = n_persons + n_robots
+    offs = np.concatenate([[0], np.cumsum(size)]).astype(np.int64)
+    node = np.repeat(np.arange(size.size), size)
+    is_p = np.arange(offs[-1]) - offs[node] < n_persons[node]
+    person = np.where(is_p, np.cumsum(is_p) - 1, -1)
+    return offs, np.where(is_p, person_cls, robot_cls), node, person, np.asarray(has_views, bool)[node]
+
+
+def disjoint_pairs(admissible):
+    """(k, rows (k,), cols (k,)) of the admissible entries of admissible (N, M) in row-major order if
+    no row and no column has two, else (-1, ...) (`fusion_kernel.disjoint_pairs`)."""
+    r, c = np.nonzero(admissible)
+    disjoint = np.all(admissible.sum(axis=1) <= 1) and np.all(admissible.sum(axis=0) <= 1)
+    return (r.size if disjoint else -1), r, c
+
+
+def cluster_yaws(yaw, wsum, yaw_var_max: float):
+    """(yaw (N,), yaw_var (N,), yaw_valid (N,)) of the clusters' circular means
+    (`fusion_kernel.cluster_yaws`): yaw = atan2(ws, wc) (given) wrapped by `ekf.wrap_angle`'s
+    formula (w = mod(a + pi, 2 pi) - pi, -pi -> pi); v = 1 / wsum: yaw_var = v where finite and > 0,
+    else 1; valid where v is finite and <= yaw_var_max."""
+    w = np.mod(yaw + np.pi, 2.0 * np.pi) - np.pi
+    with np.errstate(divide="ignore"):
+        v = 1.0 / wsum
+    return (np.where(w <= -np.pi, w + 2.0 * np.pi, w), np.where(np.isfinite(v) & (v > 0), v, 1.0),
+            np.isfinite(v) & (v <= yaw_var_max))
+
+
+def member_means(q_of, joints, stature, bone_ratio, sigma_frac: float, sigma_min: float, n_fused: int):
+    """(ok, init (Q, 17, 3), mean_stature (Q,), bone_lengths (Q, B), bone_sigma (Q, B)) of the fused
+    persons' members (`fusion_kernel.member_means`): means of the members' joints and statures
+    (a person without members: zeros), bone lengths = mean stature x bone_ratio, their sds
+    max(sigma_min, sigma_frac x length); ok: every mean stature finite and > 0."""
+    q_of = np.asarray(q_of)
+    onehot = (q_of[None, :] == np.arange(n_fused)[:, None]).astype(float)  # (Q, P)
+    cnt = np.maximum(onehot.sum(axis=1), 1.0)
+    init = np.einsum("qp,pjk->qjk", onehot, joints) / cnt[:, None, None]
+    st = onehot @ stature / cnt
+    bl = st[:, None] * np.asarray(bone_ratio)[None]
+    return bool(np.all(np.isfinite(st) & (st > 0))), init, st, bl, np.maximum(sigma_min, sigma_frac * bl)
