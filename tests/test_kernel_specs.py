@@ -1218,3 +1218,19 @@ def test_every_check_rejects_a_perturbed_result(pair: Pair):
     got = pair.run(case)
     with pytest.raises(AssertionError):
         pair.check(_perturbed(got), got, case)
+
+
+def test_tracking_update_scratch_layout_tiles_its_array():
+    """`tracking_kernel._update_track`'s scratch blocks (offset, length) follow one another without
+    gap or overlap, their lengths are their shapes' sizes (NX = 5 states, NZ = 3 measured), and
+    the combination's difference vector reuses the front (nu and S, dead by then)."""
+    tk = tracking_kernel
+    blocks = [(tk.SC_NU, tk.SC_NU_LEN, (tk.NZ,)), (tk.SC_S, tk.SC_S_LEN, (tk.NZ, tk.NZ)),
+              (tk.SC_SI, tk.SC_SI_LEN, (tk.NZ, tk.NZ)), (tk.SC_K, tk.SC_K_LEN, (tk.NX, tk.NZ)),
+              (tk.SC_IKH, tk.SC_IKH_LEN, (tk.NX, tk.NX)), (tk.SC_KR, tk.SC_KR_LEN, (tk.NX, tk.NZ))]
+    end = 0
+    for offset, length, shape in blocks:
+        assert offset == end and length == int(np.prod(shape))
+        end = offset + length
+    assert end == tk.UPDATE_SCRATCH_SIZE == 76 and (tk.NX, tk.NZ) == (5, 3)
+    assert tk.SC_COMBINE_D + tk.SC_COMBINE_D_LEN <= tk.SC_SI and tk.SC_COMBINE_D_LEN == tk.NX
