@@ -34,6 +34,8 @@ MOVING_MPS = 0.05        # a contact is a moving contact when the bed is faster 
 IN_VIEW_S = 2.0          # ... and avoidable when the person had been in view this long [s]
 CONTACT_RELEASE_M = 0.05  # a new contact with the same person needs the clearance back above this [m]
 SPEED_WINDOW_S = 0.1     # the bed's speed at t: |p(t) - p(t - window)| / window
+TTC_SAMPLE_S = 0.1       # time-to-collision is evaluated on a subsample of about this period [s] (~10 Hz)
+_TINY_S = 1e-9           # a time step or window below this [s] is none (no division by it)
 
 
 @dataclass
@@ -88,8 +90,8 @@ def speed_series(t: np.ndarray, robot: np.ndarray, window: float = SPEED_WINDOW_
     tb = np.maximum(t - window, t[0])
     w = t - tb
     pb = np.stack([np.interp(tb, t, p[:, 0]), np.interp(tb, t, p[:, 1])], 1)
-    v = np.linalg.norm(p - pb, axis=1) / np.maximum(w, 1e-9)
-    v[w <= 1e-9] = 0.0
+    v = np.linalg.norm(p - pb, axis=1) / np.maximum(w, _TINY_S)
+    v[w <= _TINY_S] = 0.0
     if len(t) > 1:
         v[0] = v[1]
     return v
@@ -147,7 +149,7 @@ def min_time_to_collision(t, robot, humans, length, width, radius, horizon: floa
     rv = np.gradient(robot[:, :2], axis=0) / dt[:, None]                       # (T,2)
     hum = np.asarray(humans, float)
     hv = np.gradient(hum[..., :2], axis=0) / dt[:, None, None]                 # (T,H,2) (NaN near gaps)
-    taus = np.arange(0.0, horizon + 1e-9, dtau)
+    taus = np.arange(0.0, horizon + _TINY_S, dtau)
     best = np.inf
     for i in range(len(t)):
         ok = np.isfinite(hum[i, :, :2]).all(-1) & np.isfinite(hv[i]).all(-1)
@@ -207,7 +209,7 @@ def run_metrics(t, robot, humans, length, width, radius, *, reached: bool, wall_
     speed = speed_series(t, robot)
     finite = nearest[np.isfinite(nearest)]
     # time-to-collision on a ~10 Hz subsample (velocities by finite differences of positions)
-    step = max(int(round(0.1 / max(float(np.median(np.diff(t))), 1e-9))), 1) if len(t) > 1 else 1
+    step = max(int(round(TTC_SAMPLE_S / max(float(np.median(np.diff(t))), _TINY_S))), 1) if len(t) > 1 else 1
     sub = slice(None, None, step)
     return RunMetrics(
         success=bool(reached and moving == 0 and not wall_contact),

@@ -50,6 +50,11 @@ from schemas.config.world import HallwayConfig
 METHODS = ("proposed", "mpc_pf", "sfm")
 # A wedged bed waits at most this many recovery.stuck_time_s for people near it before backing out.
 _HUMAN_WAIT = 3.0
+# Done at the goal also needs route progress within this [m] of the route's end (within
+# goal_tolerance_m of the end point early on, e.g. a route that comes back past its end, is not done).
+_GOAL_PROGRESS_M = 1.0
+# A human position standard deviation that is not finite counts as this [m] (badly known).
+_UNKNOWN_STD_M = 1.0
 
 
 class PlannerInputError(ValueError):
@@ -134,21 +139,11 @@ class Planner:
         ``robot_input (4,)`` and humans ``(H, 5)`` [x, y, yaw, v, omega] (H may be 0) with their
         position standard deviation ``humans_std (H,)`` [m] (None: 0; used by the safety filter)."""
         t0 = time.perf_counter()
-        pose = _finite(robot_pose, (3,), "robot_pose")
-        u_prev = np.clip(_finite(robot_input, (4,), "robot_input"), -self.u_max, self.u_max)
-        h = np.asarray(humans, dtype=float).reshape(-1, 5) if np.size(humans) else np.zeros((0, 5))
-        if not np.isfinite(h).all():
-            raise PlannerInputError("humans must be finite (H, 5) [x, y, yaw, v, omega]")
-        if not np.isfinite(t):
-            raise PlannerInputError(f"t must be finite, got {t}")
-        std = None if humans_std is None else np.nan_to_num(np.asarray(humans_std, float).reshape(-1), nan=1.0,
-                                                             posinf=1.0)
-        if std is not None and len(std) != len(h):
-            raise PlannerInputError(f"humans_std must have one value per human ({len(h)}), got {len(std)}")
+        pose, u_prev, h, std = self._checked_inputs(t, robot_pose, robot_input, humans, humans_std)
         self._ctx = (u_prev, h, std)
         if self._brake_clearance:
             self.mpc.extra_clearance_m = self._braking.stopping_distance(float(np.max(np.abs(u_prev[:2]))))
-        Np, Nc = self.mpc_cfg.n_p, self.mpc_cfg.n_c
+        Nc = self.mpc_cfg.n_c
         if self.route is None:
             u = self._stop_input(u_prev)
             return self._result(u, np.repeat(u[None], Nc, 0), pose, "no_route", t0, False)
@@ -156,7 +151,7 @@ class Planner:
         near = np.linalg.norm(h[:, :2] - pose[:2], axis=1) <= self.mpc_cfg.human_range_m
         h = h[near]
         at_goal = (np.linalg.norm(pose[:2] - self.route.end) <= self.mpc_cfg.goal_tolerance_m
-                   and self.s >= self.route.length - 1.0)
+                   and self.s >= self.route.length - _GOAL_PROGRESS_M)
         if at_goal:
             u = self._stop_input(u_prev)
             self._plan = None
@@ -167,22 +162,36 @@ class Planner:
             v0 = max(float(v0), self.mpc_cfg.v_ref_min)
             u = self.sfm.command(pose, u_prev, target, v0, h)
             return self._result(u, np.repeat(u[None], Nc, 0), pose, "sfm", t0, False)
-        # wedged: stalled, nobody within recovery.human_clear_m (people passing close are a reason to
-        # stand, not a wedge; for 3 stuck times at most) and the heading into a near wall
-        rc = self.mpc_cfg.recovery
-        stalled = self.recovery.stalled_for(t)
-        wedge = (stalled >= rc.stuck_time_s
-                 and (stalled >= _HUMAN_WAIT * rc.stuck_time_s
-                      or _nearest_clearance(pose, self.robot, h[:, :2]) > rc.human_clear_m)
-                 and wedged(self.hallway, pose, self.robot.length_m, self.robot.width_m, rc.wall_dist_m))
-        recovering = self.recovery.update(t, self.s, wedge)
+        u_seq, status = self._mpc_step(t, pose, u_prev, h)
+        return self._result(u_seq[0], u_seq, pose, status, t0, False)
+
+    def _checked_inputs(self, t, robot_pose, robot_input, humans, humans_std):
+        """(pose ``(3,)``, u_prev ``(4,)`` clipped to the box, humans ``(H, 5)``, std ``(H,)`` or None,
+        non-finite std read as _UNKNOWN_STD_M); PlannerInputError on a bad shape or value."""
+        pose = _finite(robot_pose, (3,), "robot_pose")
+        u_prev = np.clip(_finite(robot_input, (4,), "robot_input"), -self.u_max, self.u_max)
+        h = np.asarray(humans, dtype=float).reshape(-1, 5) if np.size(humans) else np.zeros((0, 5))
+        if not np.isfinite(h).all():
+            raise PlannerInputError("humans must be finite (H, 5) [x, y, yaw, v, omega]")
+        if not np.isfinite(t):
+            raise PlannerInputError(f"t must be finite, got {t}")
+        std = None if humans_std is None else np.nan_to_num(np.asarray(humans_std, float).reshape(-1),
+                                                             nan=_UNKNOWN_STD_M, posinf=_UNKNOWN_STD_M)
+        if std is not None and len(std) != len(h):
+            raise PlannerInputError(f"humans_std must have one value per human ({len(h)}), got {len(std)}")
+        return pose, u_prev, h, std
+
+    def _mpc_step(self, t: float, pose: np.ndarray, u_prev: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, str]:
+        """One MPC step towards the route (or backing out of a wedge): (u_seq ``(N_c, 4)``, status)."""
+        Np, t_s, rc = self.mpc_cfg.n_p, self.mpc_cfg.t_s, self.mpc_cfg.recovery
+        recovering = self.recovery.update(t, self.s, self._wedged(t, pose, h))
         if recovering:
-            ref, v_ref, steer_ref = self.recovery.horizon(self.route, self.s, Np, self.mpc_cfg.t_s)
+            ref, v_ref, steer_ref = self.recovery.horizon(self.route, self.s, Np, t_s)
         else:
-            ref, v_ref, steer_ref = self.route.horizon(self.s, Np, self.mpc_cfg.t_s, self.recovery.speed_cap(self.s))
-        hp = predict_cvtr(h, Np, self.mpc_cfg.t_s)
+            ref, v_ref, steer_ref = self.route.horizon(self.s, Np, t_s, self.recovery.speed_cap(self.s))
+        hp = predict_cvtr(h, Np, t_s)
         guess = None if self._plan is None else np.vstack([self._plan[1:], self._plan[-1:]])
-        reverse = self.mpc_cfg.recovery.speed if recovering else None
+        reverse = rc.speed if recovering else None
         # no reversing away from people (module docstring): anybody near the footprint now or predicted
         forward_only = (not recovering and self.mpc_cfg.allow_reverse and len(h) > 0
                         and _nearest_clearance(pose, self.robot, np.concatenate([h[:, :2], hp[..., :2].reshape(-1, 2)]))
@@ -192,32 +201,50 @@ class Planner:
                              forward_only=forward_only)
         self.last_timings = sol.timings_ms
         if sol.solved:
-            # OSQP meets constraints to its tolerance (1e-3): project the moves onto the bounds exactly
-            # (a lower bound above the last input, e.g. forward_only while backing, is approached at the rate bound)
-            u_seq = sol.u_seq.copy()
-            prev = u_prev
-            for j in range(len(u_seq)):
-                lo = np.minimum(u_lo, prev + self.du)
-                u_seq[j] = np.clip(np.clip(u_seq[j], prev - self.du, prev + self.du), lo, self.u_max)
-                prev = u_seq[j]
+            return self._accept(sol.u_seq, u_prev, u_lo), f"recovery:{sol.status}" if recovering else sol.status
+        return self._fallback(u_prev, sol.status)
+
+    def _wedged(self, t: float, pose: np.ndarray, h: np.ndarray) -> bool:
+        """Wedged: stalled, nobody within recovery.human_clear_m (people passing close are a reason to
+        stand, not a wedge; for _HUMAN_WAIT stuck times at most) and the heading into a near wall."""
+        rc = self.mpc_cfg.recovery
+        stalled = self.recovery.stalled_for(t)
+        return (stalled >= rc.stuck_time_s
+                and (stalled >= _HUMAN_WAIT * rc.stuck_time_s
+                     or _nearest_clearance(pose, self.robot, h[:, :2]) > rc.human_clear_m)
+                and wedged(self.hallway, pose, self.robot.length_m, self.robot.width_m, rc.wall_dist_m))
+
+    def _accept(self, u_seq: np.ndarray, u_prev: np.ndarray, u_lo: np.ndarray) -> np.ndarray:
+        """The solved moves projected onto the bounds exactly (OSQP meets constraints to its tolerance,
+        1e-3); a lower bound above the last input (e.g. forward_only while backing) is approached at the
+        rate bound. Becomes the plan."""
+        u_seq = u_seq.copy()
+        prev = u_prev
+        for j in range(len(u_seq)):
+            lo = np.minimum(u_lo, prev + self.du)
+            u_seq[j] = np.clip(np.clip(u_seq[j], prev - self.du, prev + self.du), lo, self.u_max)
+            prev = u_seq[j]
+        self._plan = u_seq
+        self._fails = 0
+        return u_seq
+
+    def _fallback(self, u_prev: np.ndarray, failed: str) -> tuple[np.ndarray, str]:
+        """After a failed solve: the shifted previous plan for up to ``mpc.fallback_steps`` steps, then a
+        controlled stop; the first move kept within the rate bounds of the last input."""
+        self._fails += 1
+        if self._plan is not None and self._fails <= self.mpc_cfg.fallback_steps:
+            u_seq = np.vstack([self._plan[1:], self._plan[-1:]])
             self._plan = u_seq
-            self._fails = 0
-            status = f"recovery:{sol.status}" if recovering else sol.status
+            status = f"fallback_shifted:{failed}"
         else:
-            self._fails += 1
-            if self._plan is not None and self._fails <= self.mpc_cfg.fallback_steps:
-                u_seq = np.vstack([self._plan[1:], self._plan[-1:]])
-                self._plan = u_seq
-                status = f"fallback_shifted:{sol.status}"
-            else:
-                u = self._stop_input(u_prev)
-                u_seq = np.repeat(u[None], Nc, 0)
-                self._plan = None
-                status = f"fallback_stop:{sol.status}"
-            # the shifted plan was feasible one step ago; keep its first move within the rate bounds
-            u_seq = u_seq.copy()
-            u_seq[0] = np.clip(u_seq[0], u_prev - self.du, u_prev + self.du)
-        return self._result(u_seq[0], u_seq, pose, status, t0, False)
+            u = self._stop_input(u_prev)
+            u_seq = np.repeat(u[None], self.mpc_cfg.n_c, 0)
+            self._plan = None
+            status = f"fallback_stop:{failed}"
+        # the shifted plan was feasible one step ago; keep its first move within the rate bounds
+        u_seq = u_seq.copy()
+        u_seq[0] = np.clip(u_seq[0], u_prev - self.du, u_prev + self.du)
+        return u_seq, status
 
     # ------------------------------------------------------------------
     def _stop_input(self, u_prev: np.ndarray) -> np.ndarray:
