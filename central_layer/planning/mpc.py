@@ -5,7 +5,8 @@ predicted states, control moves (u_k = u_{Nc-1} for k >= Nc), one wall slack and
 human-clearance slack per step (the layout, with every row block: `qp_layout.QPLayout`). Each step
 the problem is linearised around a nominal trajectory (the previous plan shifted by one step,
 rolled out through the nonlinear model from the current state: a real-time-iteration SQP) and
-solved once. The cost blocks, each built by one function below, in this order:
+solved once. The cost blocks, in this order (also the order in which their terms are summed
+into P and q):
 
     min  sum_k (x_k - r_k)^T Q (x_k - r_k)                                    (J2, tracking)
        + prox sum_k |x_k - xbar_k|^2                                           (trust region)
@@ -13,6 +14,7 @@ solved once. The cost blocks, each built by one function below, in this order:
        + sum_j T ((v_f - v_ref)^2 + (v_r - v_ref)^2) + R |d_j - d_ff,j|^2        (J3)
        + sum_j (u_j - u_{j-1})^T W (u_j - u_{j-1})     (u_{-1} = last applied input)  (rate)
        + sum_k rho_s s_k^2 + mu_s s_k + rho_e e_k^2 + mu_e e_k,  mu = 10 sqrt(rho)    (slacks)
+         (10 = LINEAR_SLACK_GAIN)
 
 and the constraint row blocks, in this order:
 
@@ -26,9 +28,12 @@ and the constraint row blocks, in this order:
            signed rectangle-point distance)
     s_pos, e_pos    s_k >= 0, e_k >= 0
 
-OSQP is set up once; every step only the data vectors (P.x, A.x, q, l, u) change and are
-written straight into the fixed CSC pattern through slot maps computed at construction (what
-does not change is written once into the base data). The rollout, J1 and the clearance rows
+A block's constant part, if it has one, is built once into the base data at construction
+(``_tracking_weights``, ``_proximal_weights``, ... ``_slack_rows``); the part that changes, if any,
+by one builder per step (``_tracking_cost``, ``_proximal_cost``, ``_field_cost``, ... ``_human_rows``);
+both lists run in the order above. OSQP is set up once; every step only the data vectors (P.x, A.x, q, l,
+u) change and are written straight into the fixed CSC pattern through slot maps computed at
+construction (`qp_layout.SparsityPattern`). The rollout, J1 and the clearance rows
 are compiled (`qp_kernel`). Each step has a real-time budget of ``osqp.max_iter`` ADMM
 iterations (`osqp_step.OSQPStep`): a step that spends it hands its dual to the next step's
 nearly equal QP (so hard QPs converge over a few steps instead of stalling one) and its iterate
