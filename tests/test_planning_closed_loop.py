@@ -13,6 +13,7 @@ from central_layer.planning.mpc import MPCSolution
 from central_layer.planning.planner import Planner, PlannerInputError
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
+from schemas.geometry import rect_point_distance
 from sim.bed_plant import BedPlant
 from sim.hallway import hallway_geometry
 from sim.ped_replay import PedestrianReplay, ReplayFileError, read_pedestrian_csv
@@ -132,7 +133,6 @@ def test_pedestrians_reach_goals_and_avoid_the_robot():
         ps.step(0.02, robot, (2.6, 1.0))
         ids, st = ps.observe()
         if len(ids):
-            from schemas.geometry import rect_point_distance
             gaps.append(float(rect_point_distance(robot, 2.6, 1.0, st[:, :2])[0]))
     assert ps.finished[0]                              # walked around the bed to its goal
     assert min(gaps) > 0.25                            # never touched the (standing) bed

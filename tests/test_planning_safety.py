@@ -4,10 +4,12 @@ not yield, the crowd bench."""
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from bench import crowd
 from bench.planner import MethodSpec, PlanningSetup, run_episode
 from schemas import kinematics as kin
 from central_layer.planning.metrics import clearance_series, contact_events, run_metrics
@@ -17,8 +19,12 @@ from schemas.config import load_site
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.errors import ConfigError
-from sim.crowds import FreeSpaceError, crowd_windows, free_space_override, parse_free_space
+from sim.crowds import (ETH_CSV, ETH_FREE_SPACE, ETH_GOAL, ETH_START, FreeSpaceError, crowd_windows,
+                        free_space_override, parse_free_space)
+from sim.hallway import hallway_geometry
 from sim.ped_replay import PedestrianReplay, read_pedestrian_csv, tracks_window
+from sim.scenarios import scenario
+from sim.world_node import WorldModel
 
 ROBOT = RobotConfig()
 
@@ -154,8 +160,6 @@ def test_safety_config_names_bad_keys():
 def test_closed_loop_among_people_who_do_not_yield(method, avoidable):
     """ETH window t = 575..620 s (6.4 people in view): the unfiltered MPC drives into people it saw coming;
     the filter alone, and the bridge's monitor alone, keep it from that."""
-    from sim.crowds import ETH_CSV, ETH_FREE_SPACE, ETH_GOAL, ETH_START
-
     setup = PlanningSetup.from_site("deploy/site.toml", [free_space_override(ETH_FREE_SPACE)])
     tracks = tracks_window(read_pedestrian_csv(ETH_CSV), 575.0, 620.0)
     spec = MethodSpec.parse(method, setup)
@@ -185,10 +189,8 @@ def test_planner_constraint_mode_grows_the_mpc_clearance():
 
 
 def test_bench_crowd_cli_rows_summary_and_worst_window_plot(tmp_path):
-    from bench.crowd import main
-
     out = tmp_path / "crowd.json"
-    assert main(["--windows", "1", "--window-s", "20", "--methods", "proposed", "--json", str(out)]) == 0
+    assert crowd.main(["--windows", "1", "--window-s", "20", "--methods", "proposed", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     win = [r for r in rows if r["kind"] == "window"]
     summ = [r for r in rows if r["kind"] == "summary"]
@@ -199,10 +201,6 @@ def test_bench_crowd_cli_rows_summary_and_worst_window_plot(tmp_path):
 
 
 def test_world_model_replays_recorded_people(tmp_path):
-    from sim.hallway import hallway_geometry
-    from sim.scenarios import scenario
-    from sim.world_node import WorldModel
-
     f = tmp_path / "two.csv"
     f.write_text("t,id,x,y\n0,4,5,0\n2,4,3,0\n1,9,8,1\n")
     rep = PedestrianReplay.load(f)
@@ -216,9 +214,7 @@ def test_world_model_replays_recorded_people(tmp_path):
 
 
 def test_central_layer_gives_the_planner_each_persons_position_std():
-    from types import SimpleNamespace
-
-    from central_layer.node import person_position_std
+    from central_layer.node import person_position_std  # the process shell: loaded by this test only
 
     cov = np.zeros((3, 5, 5))
     cov[:, 0, 0] = [0.04, 0.01, 0.09]
