@@ -348,7 +348,7 @@ class SocialMPC:
         self.osqp.load(qp.Px, qp.q, qp.Ax, qp.l, qp.u, self._warm_primal(nom))
         t3 = time.perf_counter()
         out = self.osqp.run()
-        t4 = time.perf_counter()
+        t4 = t3 + out.solve_s  # the bare solve; judging the iterate counts as post
         self._last_qp = qp
         u_seq, x_pred = self._plan(out, nom, u_lo_seq)
         t5 = time.perf_counter()

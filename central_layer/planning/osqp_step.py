@@ -14,6 +14,7 @@ nominal trajectory and the dual at the last kept dual, and ``run`` solves with a
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,12 +29,14 @@ _OUT_OF_BUDGET = (osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQ
 @dataclass
 class OSQPOutcome:
     """z ``(n,)`` the primal iterate (None if OSQP returned none), status OSQP's status string, solved
-    (usable, see the module docstring), iterations ADMM iterations spent."""
+    (usable, see the module docstring), iterations ADMM iterations spent, solve_s the wall time of
+    OSQP's solve() alone [s]."""
 
     z: np.ndarray | None
     status: str
     solved: bool
     iterations: int
+    solve_s: float
 
 
 class OSQPStep:
@@ -67,7 +70,9 @@ class OSQPStep:
 
     def run(self) -> OSQPOutcome:
         """Solve within the budget; accept or reject the iterate and keep its dual (module docstring)."""
+        t0 = time.perf_counter()
         res = self.solver.solve(raise_error=False)
+        solve_s = time.perf_counter() - t0
         z = res.x
         finite = z is not None and np.isfinite(z).all() and np.isfinite(res.y).all()
         st = res.info.status_val
@@ -75,4 +80,5 @@ class OSQPStep:
         solved = finite and (st == osqp.SolverStatus.OSQP_SOLVED
                              or (out_of_budget and res.info.prim_res <= self.settings.accept_prim_res))
         self._y = res.y.copy() if finite and (solved or out_of_budget) else None
-        return OSQPOutcome(z=z, status=str(res.info.status), solved=bool(solved), iterations=int(res.info.iter))
+        return OSQPOutcome(z=z, status=str(res.info.status), solved=bool(solved), iterations=int(res.info.iter),
+                           solve_s=solve_s)
