@@ -46,6 +46,7 @@ Pure: time is an argument, no I/O.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -57,6 +58,10 @@ _ARRIVAL_QUANTILE = 0.02
 _FORGET = 0.8
 _PAIR_GATE_CHI2 = 6.6  # 1 dof, 99 %
 _MIN_INFO = 6.0e3  # s^-2: relative offset standard deviation <= ~13 ms before it is used
+# Longest span of two detections of one node interpolated for clock offsets (s).
+_PAIR_GAP_S = 0.25
+# Detections per node kept in a track's history (`Track.recent`) for the interpolation.
+_RECENT_PER_NODE = 3
 
 
 @dataclass
@@ -100,6 +105,19 @@ class ClockOffsets:
         self.max_offset_s = float(max_offset_s)
         self._last_revision: float | None = None
         self.revisions = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> "ClockOffsets":
+        """The offsets of `[tracker]` (a `schemas.config.tracking.TrackerConfig`): configured
+        `clock_offsets_s`, estimated online with `estimate_clock_offsets` and the `clock_*` settings."""
+        return cls(
+            cfg.clock_offsets_s,
+            estimate=cfg.estimate_clock_offsets,
+            update_period_s=cfg.clock_update_period_s,
+            min_speed=cfg.clock_min_speed,
+            gain=cfg.clock_gain,
+            max_offset_s=cfg.clock_max_offset_s,
+        )
 
     # -- queries -----------------------------------------------------------
     def configured(self, node: str) -> float:
@@ -158,6 +176,53 @@ class ClockOffsets:
         st.info += float(u @ Wu)
         st.score += sign * float(r @ Wu)
         st.samples += 1
+
+    def observe_tracks(self, pairs: list, members, fresh: bool) -> None:
+        """Motion-consistency evidence (module docstring, 1.) from one group's matched pairs.
+
+        pairs: (track, detection row) of the group, members: per detection row the node detections
+        fused into it (`frames.Member`s). For each member of node i at stamp t2, the same track's
+        previous detection of that node (t1, p1, C1) and every detection of another node j at
+        t1 < t_j < t2 give, with w = (t_j - t1) / (t2 - t1),
+            r = p_j - ((1 - w) p1 + w p2),   S = C_j + (1 - w)^2 C1 + w^2 C2     (`observe_pair`),
+        with the track's velocity before t1 as the direction, when the track is confirmed and the
+        group `fresh` (never processed before). Every member then joins the track's history
+        `track.recent` (node -> the last _RECENT_PER_NODE (stamp, position, cov, velocity)).
+        """
+        n_members = len(members)
+        for tr, j in pairs:
+            if n_members <= j:
+                continue
+            yaw, v = tr.x.item(2), tr.x.item(3)
+            u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
+            recent = tr.recent
+            take = tr.confirmed and fresh
+            for m in members[j]:
+                node, stamp = m.node_id, m.stamp
+                hist = recent.get(node, ())  # a tuple of <= _RECENT_PER_NODE detections
+                if take and hist:
+                    self._observe_bracketed(recent, m, hist[-1])
+                if not hist or hist[-1][0] <= stamp:
+                    recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-_RECENT_PER_NODE:]
+
+    def _observe_bracketed(self, recent: dict, m, prev: tuple) -> None:
+        """`observe_pair` for member m against the interpolation from its node's previous detection
+        prev = (t1, p1, C1, u1) to it, at every other node's detection in between (`observe_tracks`)."""
+        # the velocity the track had before the earliest of these detections:
+        # independent of their noise (a velocity that already saw them is correlated with it)
+        t1, p1, C1, u1 = prev
+        span = m.stamp - t1
+        if not 0.0 < span <= _PAIR_GAP_S:
+            return
+        for other, ohist in recent.items():
+            if other == m.node_id:
+                continue
+            for ti, pi, Ci, _ in ohist:
+                if t1 < ti < m.stamp:
+                    w = (ti - t1) / span
+                    pj = (1.0 - w) * p1 + w * m.position
+                    Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
+                    self.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
 
     # -- revision ----------------------------------------------------------
     def maybe_update(self, t: float) -> bool:

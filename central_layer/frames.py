@@ -10,7 +10,7 @@ estimation.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import accumulate
 from typing import NamedTuple
 
@@ -60,8 +60,6 @@ class NodeFrame:
     def select_people(self, keep: np.ndarray) -> "NodeFrame":
         """The frame with only the persons where ``keep (P,)`` is True; their views follow them
         (``view_person`` re-indexed), views of persons not kept (or of no person) are dropped."""
-        from dataclasses import replace
-
         keep = np.asarray(keep, bool)
         new_index = np.cumsum(keep) - 1
         vp = np.asarray(self.view_person, np.int64)
@@ -85,8 +83,6 @@ class NodeFrame:
         return self.joints is not None and self.view_mean.shape[0] > 0
 
     def with_times(self, stamp: float | None = None, arrival: float | None = None) -> "NodeFrame":
-        from dataclasses import replace
-
         return replace(
             self,
             stamp=self.stamp if stamp is None else float(stamp),

@@ -31,7 +31,7 @@ them) and the circular means. The node detections behind each fused one
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache, lru_cache
+from functools import lru_cache
 from itertools import accumulate
 from typing import Callable
 
@@ -40,7 +40,16 @@ import numpy as np
 from central_layer import fusion_kernel as _kernel
 from central_layer.association import cluster_rows
 from central_layer.frames import PERSON, ROBOT, Detections, MemberTable, NodeFrame
+from edge_node.pose.anthropometry import BONE_RATIO
+from edge_node.pose.mle import refine_poses_checked
+from edge_node.pose.yaw import ALL_VALID_MAP
 from schemas.skeleton import L_HIP, NUM_JOINTS as J, R_HIP
+
+# The edge node's constants in the kernels' layout (writeable float copies: the kernels take no
+# read-only arrays): the torso vector's map of all joints (2, 51) (`yaw.ALL_VALID_MAP`) and the
+# bone lengths in units of stature (B,) (`anthropometry.BONE_RATIO`).
+_YAW_MAP = np.array(ALL_VALID_MAP, dtype=float)
+_BONE_RATIO = np.array(BONE_RATIO, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -92,47 +101,10 @@ def info_fuse(p: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Cf @ np.einsum("kij,kj->i", info, p), Cf
 
 
-try:  # import the edge solver with this module: its compiled kernels load at process start
-    import edge_node.pose.mle as _edge_mle  # noqa: F401
-except ImportError:  # pragma: no cover - depends on the edge package being installed
-    _edge_mle = None
-
-
-@cache  # resolved once: an import statement per call costs microseconds
-def _edge_solver():
-    """The edge solver's entry for checked arrays (`refine_poses_checked`): every float of a node
-    frame was checked finite by the wire codec (or computed by the edge pipeline), and the view and
-    LiDAR person indices are built here in range."""
-    try:
-        from edge_node.pose.mle import refine_poses_checked as refine_poses
-    except ImportError as exc:  # pragma: no cover - depends on the edge package being installed
-        raise ImportError(
-            "multi-view fusion needs edge_node.pose.mle.refine_poses (the edge node's pose solver); "
-            "install the edge package or set FusionParams(multiview=False)"
-        ) from exc
-    return refine_poses
-
-
-@cache
-def _edge_yaw_map() -> np.ndarray:
-    """The torso vector's map of all joints (2, 51) (`yaw.ALL_VALID_MAP`), in the kernels' layout."""
-    from edge_node.pose.yaw import ALL_VALID_MAP
-
-    return np.array(ALL_VALID_MAP, dtype=float)  # a writeable copy: the kernels take no read-only arrays
-
-
 @lru_cache(maxsize=64)
 def _torso_maps(Q: int) -> np.ndarray:
-    """`_edge_yaw_map` for each of Q people (Q, 2, 51), the solver's cov_map (shared: only read)."""
-    return np.repeat(_edge_yaw_map()[None], Q, 0)
-
-
-@cache
-def _edge_bone_ratio() -> np.ndarray:
-    """Bone lengths in units of stature (B,) (`anthropometry.BONE_RATIO`), in the kernels' layout."""
-    from edge_node.pose.anthropometry import BONE_RATIO
-
-    return np.array(BONE_RATIO, dtype=float)
+    """`_YAW_MAP` for each of Q people (Q, 2, 51), the solver's cov_map (shared: only read)."""
+    return np.repeat(_YAW_MAP[None], Q, 0)
 
 
 def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
@@ -193,33 +165,11 @@ def multiview_refine(
     `refine_poses` or a callable with its signature (default `refine_poses_checked`).
     """
     Q = int(n_fused)
-    solver = solver or _edge_solver()
+    solver = solver or refine_poses_checked
     offp = list(accumulate((f.n_persons for f in frames), initial=0))  # first person row of each frame
-    # views: person row of each view -> its fused person; the views of unfused persons are left out
-    vq = q_of[np.concatenate([f.view_person + offp[k] for k, f in enumerate(frames)])]
-    vm, vc, vv = (np.concatenate([getattr(f, name) for f in frames]) for name in ("view_mean", "view_cov", "view_valid"))
-    keep = vq >= 0
-    if not keep.all():
-        vm, vc, vv, vq = vm[keep], vc[keep], vv[keep], vq[keep]
-    # LiDAR constraint sets of the fused persons that have any
-    l_args, lidar = (None, None, None), {}
-    lf = ([k for k, f in enumerate(frames) if f.lidar_valid is not None and np.count_nonzero(f.lidar_valid)]
-          if params.use_lidar else [])
-    if lf:
-        lq = np.concatenate([q_of[offp[k]:offp[k + 1]] for k in lf])
-        lv = np.concatenate([frames[k].lidar_valid for k in lf])
-        has = (lq >= 0) & lv.any(axis=1)
-        if has.any():
-            lm = np.concatenate([frames[k].lidar_mean for k in lf])[has]
-            lc = np.concatenate([frames[k].lidar_cov for k in lf])[has]
-            l_args, lidar = (lm, lc, lv[has]), dict(lidar_person=lq[has])
-    ratio = _edge_bone_ratio()
-    init, mean_stature = np.empty((Q, J, 3)), np.empty(Q)
-    bone_lengths, bone_sigma = np.empty((Q, ratio.shape[0])), np.empty((Q, ratio.shape[0]))
-    if not _kernel.member_means(q_of, joints, stature, ratio, float(params.bone_sigma_frac),
-                                float(params.bone_sigma_min_m), init, mean_stature, bone_lengths, bone_sigma):
-        raise ValueError("stature must be finite and > 0 m")
-    full_map = _edge_yaw_map()
+    vm, vc, vv, vq = _fused_views(frames, q_of, offp)
+    l_args, lidar = _fused_lidar(frames, q_of, offp) if params.use_lidar else ((None, None, None), {})
+    init, bone_lengths, bone_sigma = _member_priors(q_of, joints, stature, params, Q)
     L = _torso_maps(Q)  # the yaw counts every joint of the fused skeleton
     res = solver(
         vm,
@@ -237,6 +187,52 @@ def multiview_refine(
         cov_map=L,
         **lidar,
     )
+    return _fused_poses(res, Q)
+
+
+def _fused_views(frames: list[NodeFrame], q_of: np.ndarray, offp: list[int]):
+    """Every view of the fused persons, all frames at once: view_mean (V, 17, 3), view_cov (V, 17, 3, 3),
+    view_valid (V, 17) and the fused person of each (V,); the views of unfused persons are left out.
+    offp: the first person row of each frame."""
+    vq = q_of[np.concatenate([f.view_person + offp[k] for k, f in enumerate(frames)])]
+    vm, vc, vv = (np.concatenate([getattr(f, name) for f in frames]) for name in ("view_mean", "view_cov", "view_valid"))
+    keep = vq >= 0
+    if not keep.all():
+        vm, vc, vv, vq = vm[keep], vc[keep], vv[keep], vq[keep]
+    return vm, vc, vv, vq
+
+
+def _fused_lidar(frames: list[NodeFrame], q_of: np.ndarray, offp: list[int]) -> tuple[tuple, dict]:
+    """The LiDAR constraint sets of the fused persons that have any, as the solver's arguments:
+    ((lidar_mean (S, 17, 3), lidar_cov (S, 17, 3, 3), lidar_valid (S, 17)), {lidar_person: (S,)}),
+    or ((None, None, None), {}) when there are none."""
+    l_args, lidar = (None, None, None), {}
+    lf = [k for k, f in enumerate(frames) if f.lidar_valid is not None and np.count_nonzero(f.lidar_valid)]
+    if lf:
+        lq = np.concatenate([q_of[offp[k]:offp[k + 1]] for k in lf])
+        lv = np.concatenate([frames[k].lidar_valid for k in lf])
+        has = (lq >= 0) & lv.any(axis=1)
+        if has.any():
+            lm = np.concatenate([frames[k].lidar_mean for k in lf])[has]
+            lc = np.concatenate([frames[k].lidar_cov for k in lf])[has]
+            l_args, lidar = (lm, lc, lv[has]), dict(lidar_person=lq[has])
+    return l_args, lidar
+
+
+def _member_priors(q_of: np.ndarray, joints: np.ndarray, stature: np.ndarray, params: FusionParams, Q: int):
+    """The solver's start and bone priors of the Q fused persons from their members
+    (`fusion_kernel.member_means`): init (Q, 17, 3), bone_lengths (Q, B), bone_sigma (Q, B)."""
+    ratio = _BONE_RATIO
+    init, mean_stature = np.empty((Q, J, 3)), np.empty(Q)
+    bone_lengths, bone_sigma = np.empty((Q, ratio.shape[0])), np.empty((Q, ratio.shape[0]))
+    if not _kernel.member_means(q_of, joints, stature, ratio, float(params.bone_sigma_frac),
+                                float(params.bone_sigma_min_m), init, mean_stature, bone_lengths, bone_sigma):
+        raise ValueError("stature must be finite and > 0 m")
+    return init, bone_lengths, bone_sigma
+
+
+def _fused_poses(res, Q: int) -> MultiviewResult:
+    """Position, yaw and its variance of the solver's Q skeletons `res` (`MultiviewResult`)."""
     joints = _kernel_layout(res.joints, float)  # no copy for the edge solver's arrays
     valid = _kernel_layout(res.valid, bool)
     cov_f = getattr(res, "covariance", None)  # Cov_F (Q, 2, 2)
@@ -246,7 +242,7 @@ def multiview_refine(
     # (`fusion_kernel.skeleton_poses`); a skeleton or Cov_F with NaN / inf is not passed on: the
     # pose of the zeroed skeleton (position 0, yaw 0, var pi^2), zero joints, not ok
     finite, position, yaw, yaw_var = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
-    _kernel.skeleton_poses(joints, has_cov, cov_f, full_map, L_HIP, R_HIP, finite, position, yaw, yaw_var)
+    _kernel.skeleton_poses(joints, has_cov, cov_f, _YAW_MAP, L_HIP, R_HIP, finite, position, yaw, yaw_var)
     ok = np.asarray(res.converged, bool) & finite
     if not finite.all():
         joints = np.where(finite[:, None, None], joints, 0.0)
@@ -270,6 +266,31 @@ def _person_stack(frames: list[NodeFrame]):
     return cat("joints", (J, 3), float), cat("joints_valid", (J,), bool), cat("stature", (), float)
 
 
+def _frame_rows(frames: list[NodeFrame], n_p: list[int], n_r: list[int], n: int):
+    """The n detection rows of the frames (frame by frame: its n_p persons, then its n_r robots):
+    offs (K + 1,) each frame's first row, cls (n,), node_of (n,) its frame, prow (n,) its person row
+    (-1: a robot), has_views (n,) its frame sent views (`fusion_kernel.frame_rows`)."""
+    K = len(frames)
+    offs, cls, node_of, prow = (np.empty(K + 1, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
+                                np.empty(n, np.int64))
+    has_views = np.empty(n, bool)
+    _kernel.frame_rows(np.array(n_p, np.int64), np.array(n_r, np.int64),
+                       np.array([f.has_views for f in frames], bool), PERSON, ROBOT, offs, cls, node_of, prow,
+                       has_views)
+    return offs, cls, node_of, prow, has_views
+
+
+def _detection_rows(frames: list[NodeFrame], params: FusionParams, n: int):
+    """Planar position (n, 2), its covariance (n, 2, 2) with the noise floor, yaw (n,) and its
+    variance (n,) with the floor, of the n detection rows (`fusion_kernel.detection_rows`)."""
+    pose = np.concatenate([a for f in frames for a in (f.pose, f.robot_pose)], dtype=float)
+    pose_cov = np.concatenate([a for f in frames for a in (f.pose_cov, f.robot_pose_cov)], dtype=float)
+    pos, cov, yaw, yvar = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
+    _kernel.detection_rows(pose.reshape(n, 3), pose_cov.reshape(n, 3, 3), params.pos_sigma_floor_m**2,
+                           params.yaw_sigma_floor_rad**2, pos, cov, yaw, yvar)
+    return pos, cov, yaw, yvar
+
+
 def fuse_frames(
     frames: list[NodeFrame],
     stamps: list[float],
@@ -289,24 +310,14 @@ def fuse_frames(
     the yaws' circular means.
     """
     t = float(np.add.reduce(np.asarray(stamps, float)) / len(stamps)) if len(stamps) else 0.0  # = np.mean
-    K = len(frames)
     n_p = [f.n_persons for f in frames]
     n_r = [f.robot_pose.shape[0] for f in frames]
     n = sum(n_p) + sum(n_r)
     if n == 0:
         return Detections(t, np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.ones(0), np.zeros(0, bool),
                           np.zeros(0, np.uint8), np.zeros(0), (), np.zeros((0, J, 3)), np.zeros((0, J), bool))
-    offs, cls, node_of, prow = (np.empty(K + 1, np.int64), np.empty(n, np.int64), np.empty(n, np.int64),
-                                np.empty(n, np.int64))
-    has_views = np.empty(n, bool)
-    _kernel.frame_rows(np.array(n_p, np.int64), np.array(n_r, np.int64),
-                       np.array([f.has_views for f in frames], bool), PERSON, ROBOT, offs, cls, node_of, prow,
-                       has_views)
-    pose = np.concatenate([a for f in frames for a in (f.pose, f.robot_pose)], dtype=float)
-    pose_cov = np.concatenate([a for f in frames for a in (f.pose_cov, f.robot_pose_cov)], dtype=float)
-    pos, cov, yaw, yvar = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
-    _kernel.detection_rows(pose.reshape(n, 3), pose_cov.reshape(n, 3, 3), params.pos_sigma_floor_m**2,
-                           params.yaw_sigma_floor_rad**2, pos, cov, yaw, yvar)
+    offs, cls, node_of, prow, has_views = _frame_rows(frames, n_p, n_r, n)
+    pos, cov, yaw, yvar = _detection_rows(frames, params, n)
     clusters = cluster_rows(pos, cov, cls, offs, gate_chi2=params.gate_chi2, gate_m=params.gate_m)
     N, cid = clusters.n, clusters.cid
     joints, joints_valid, stature = _person_stack(frames)

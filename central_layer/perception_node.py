@@ -32,10 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from central_layer.baseline import BaselineFuser
+from central_layer.delay_compensation import corrected_stamp
 from central_layer.frames import NodeFrame
-from schemas.geometry import HallwayGeometry
 from central_layer.plausibility import DetectionScreen, RobotStateScreen
 from central_layer.tracker import Tracker, TrackSet, fusion_params
+from schemas.bus import RateLimitedLog
+from schemas.geometry import HallwayGeometry
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -72,6 +74,8 @@ class PerceptionLoop:
             self.cl = BaselineFuser(self.cfg, fusion)
         else:
             raise ValueError(f"central.mode must be 'delay_aware' or 'baseline', got {self.mode!r}")
+        # the clock offsets that map node stamps to the CL clock (none in the baseline mode, which ignores them)
+        self.clock = self.cl.clock if isinstance(self.cl, Tracker) else None
         self.nodes: dict[str, NodeStatus] = {n.id: NodeStatus() for n in site.nodes}
         self.counters: dict[str, int] = {"detections": 0, "bad_frames": 0, "ticks": 0, "tick_errors": 0}
         self._had_token: set[str] = set()  # nodes whose liveliness token was ever seen
@@ -79,8 +83,6 @@ class PerceptionLoop:
         self.screen = DetectionScreen(self.nodes, hallway, site.plausibility, site.tracker)
         self.robot_screen = RobotStateScreen(hallway, site.plausibility, site.tracker, site.robot.v_max)
         self.rejected: collections.Counter[str] = collections.Counter()  # "detections/<reason>", "robot_state/<reason>"
-        from schemas.bus import RateLimitedLog
-
         self._reject_log = RateLimitedLog("central plausibility", site.plausibility.log_every_s)
 
     def _reject(self, what: str, reason: str, detail: str) -> None:
@@ -115,7 +117,7 @@ class PerceptionLoop:
         self.cl.ingest(frame)
         st.last_arrival = float(arrival_s)
         st.last_capture = frame.stamp
-        corrected = self.cl.clock.correct(frame.node_id, frame.stamp) if isinstance(self.cl, Tracker) else frame.stamp
+        corrected = corrected_stamp(self.clock, frame.node_id, frame.stamp)
         st.latency.append(float(arrival_s) - corrected)
         st.frames += 1
         self.counters["detections"] += 1
@@ -193,14 +195,13 @@ class PerceptionLoop:
         caps = []
         for n, st in self.nodes.items():
             if t_now - st.last_arrival <= self.central.node_timeout_s:
-                caps.append(self.cl.clock.correct(n, st.last_capture) if isinstance(self.cl, Tracker) else st.last_capture)
+                caps.append(corrected_stamp(self.clock, n, st.last_capture))
         return min(caps) if caps else None
 
     def newest_capture(self) -> float | None:
         """Capture time (CL clock, s) of the newest frame received from any node, None if none yet
         (what tracks rest on when no node is sending any more)."""
-        caps = [self.cl.clock.correct(n, st.last_capture) if isinstance(self.cl, Tracker) else st.last_capture
-                for n, st in self.nodes.items() if st.frames]
+        caps = [corrected_stamp(self.clock, n, st.last_capture) for n, st in self.nodes.items() if st.frames]
         return max(caps) if caps else None
 
     def all_sending_since(self, t_s: float, t_now: float) -> bool:
@@ -215,8 +216,8 @@ class PerceptionLoop:
         for n, st in self.nodes.items():
             if st.latency:
                 d[f"latency_ms_p50/{n}"] = f"{1000.0 * float(np.median(np.fromiter(st.latency, float))):.1f}"
-        if isinstance(self.cl, Tracker):
-            for n, o in self.cl.clock.offsets().items():
+        if self.clock is not None:
+            for n, o in self.clock.offsets().items():
                 d[f"clock_offset_ms/{n}"] = f"{1000.0 * o:.1f}"
         return d
 

@@ -33,10 +33,8 @@ Time is an argument (float seconds, CL clock) everywhere; nothing here reads a c
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, field, replace
-from operator import attrgetter
 from typing import Callable
 
 import numpy as np
@@ -46,13 +44,12 @@ from central_layer import tracking_kernel as _tk
 from central_layer.tracking_kernel import wrap_angle as _wrap
 from central_layer.association import associate_tracks, mahalanobis_cost
 from central_layer.clock import ClockOffsets
+from central_layer.delay_compensation import CaptureHistory, Entry
 from central_layer.frames import PERSON, ROBOT, Detections, NodeFrame
 from central_layer.fusion import FusionParams, fuse_frames
 from schemas.config.tracking import TrackerConfig
 
 
-# Longest span of two detections of one node interpolated for clock offsets (s).
-_PAIR_GAP_S = 0.25
 # Yaw variance that makes a [x, y, yaw] update a position-only one (rad^2).
 _NO_YAW_VAR = 1.0e8
 # People's third IMM model, "stopping": speed and turn rate decay with this time
@@ -217,24 +214,6 @@ def fusion_params(cfg: TrackerConfig, mle=None, **overrides) -> FusionParams:
     return FusionParams.from_mle(mle, **base) if mle is not None else FusionParams(**base)
 
 
-class _Entry:
-    """A frame kept in the history at corrected stamp t, keyed by (corrected stamp, node, raw stamp).
-
-    The key is built once here: bisection, re-filtering and pruning compare it many times per step.
-    """
-
-    __slots__ = ("t", "frame", "key")
-
-    def __init__(self, t: float, frame: NodeFrame) -> None:
-        self.t = t
-        self.frame = frame
-        self.key: tuple[float, str, float] = (t, frame.node_id, frame.stamp)
-
-
-_entry_key = attrgetter("key")
-_entry_t = attrgetter("t")
-
-
 @dataclass
 class _State:
     """Everything re-filtering restores: the tracks, the filter time and the id counter."""
@@ -245,6 +224,44 @@ class _State:
 
     def copy(self) -> "_State":
         return _State([tr.copy() for tr in self.tracks], self.t, self.next_id)
+
+
+def process_noises(cfg: TrackerConfig) -> dict[int, list[ekf.ProcessNoise]]:
+    """The IMM models' process noises per class. People: steady CVTR, manoeuvre CVTR, stopping
+    (the steady noise, speed and turn rate decaying with STOP_TAU_S); robot: steady and
+    manoeuvre (the steady sigmas times `robot_maneuver_factor`)."""
+    f = cfg.robot_maneuver_factor
+    steady = ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma)
+    return {
+        PERSON: [
+            steady,
+            ekf.ProcessNoise(cfg.maneuver_accel_sigma, cfg.maneuver_yaw_accel_sigma, cfg.maneuver_lateral_sigma),
+            replace(steady, speed_tau_s=STOP_TAU_S),
+        ],
+        ROBOT: [
+            ekf.ProcessNoise(cfg.robot_accel_sigma, cfg.robot_yaw_accel_sigma, cfg.robot_lateral_sigma),
+            ekf.ProcessNoise(
+                cfg.robot_accel_sigma * f, cfg.robot_yaw_accel_sigma * f, cfg.robot_lateral_sigma * f
+            ),
+        ],
+    }
+
+
+def switching_rates(cfg: TrackerConfig) -> dict[int, np.ndarray]:
+    """IMM switching rate matrices Lam (1/s, rows sum to 0) per class. People, models [steady, manoeuvre, stopping]:
+
+        [[-a - s_in, a,        s_in ],
+         [ b,       -b - s_in, s_in ],
+         [ s_out/2,  s_out/2, -s_out]]
+
+    a = maneuver_rate_hz, b = steady_rate_hz, (s_in, s_out) = STOP_RATES_HZ; robot: the 2x2 block of a, b.
+    """
+    a, b = cfg.maneuver_rate_hz, cfg.steady_rate_hz
+    s_in, s_out = STOP_RATES_HZ
+    return {
+        PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
+        ROBOT: np.array([[-a, a], [b, -b]]),
+    }
 
 
 class Tracker:
@@ -268,51 +285,16 @@ class Tracker:
         self.cfg = cfg
         self.fusion = fusion or fusion_params(cfg)
         self.solver = solver
-        self.clock = clock or ClockOffsets(
-            cfg.clock_offsets_s,
-            estimate=cfg.estimate_clock_offsets,
-            update_period_s=cfg.clock_update_period_s,
-            min_speed=cfg.clock_min_speed,
-            gain=cfg.clock_gain,
-            max_offset_s=cfg.clock_max_offset_s,
-        )
-        f = cfg.robot_maneuver_factor
-        steady = ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma)
-        self._noise = {
-            PERSON: [
-                steady,
-                ekf.ProcessNoise(cfg.maneuver_accel_sigma, cfg.maneuver_yaw_accel_sigma, cfg.maneuver_lateral_sigma),
-                replace(steady, speed_tau_s=STOP_TAU_S),
-            ],
-            ROBOT: [
-                ekf.ProcessNoise(cfg.robot_accel_sigma, cfg.robot_yaw_accel_sigma, cfg.robot_lateral_sigma),
-                ekf.ProcessNoise(
-                    cfg.robot_accel_sigma * f, cfg.robot_yaw_accel_sigma * f, cfg.robot_lateral_sigma * f
-                ),
-            ],
-        }
-        # IMM switching rate matrices Lam (1/s, rows sum to 0). People, models [steady, manoeuvre, stopping]:
-        #   [[-a - s_in, a,        s_in ],
-        #    [ b,       -b - s_in, s_in ],
-        #    [ s_out/2,  s_out/2, -s_out]]
-        # a = maneuver_rate_hz, b = steady_rate_hz, (s_in, s_out) = STOP_RATES_HZ; robot: the 2x2 block of a, b.
-        a, b = cfg.maneuver_rate_hz, cfg.steady_rate_hz
-        s_in, s_out = STOP_RATES_HZ
-        self._rates = {
-            PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
-            ROBOT: np.array([[-a, a], [b, -b]]),
-        }
+        self.clock = clock or ClockOffsets.from_config(cfg)
+        self._noise = process_noises(cfg)
+        self._rates = switching_rates(cfg)
         # the same model sets in the compiled kernels' form (imm.ModelSet)
         self._models = {c: imm.ModelSet.of(self._noise[c], self._rates[c]) for c in (PERSON, ROBOT)}
         self._pending: list[NodeFrame] = []
-        self._entries: list[_Entry] = []  # sorted by key
-        self._groups: list[tuple[float, float, tuple]] = []  # processed: (t_first, t_last, keys)
-        self._snapshots: list[_State] = []  # state before each processed group
+        # frames at their corrected capture stamps, snapshots for re-filtering (delay_compensation)
+        self._history = CaptureHistory(cfg.fusion_window_s, cfg.history_s, cfg.max_latency_s)
         self._state = _State()
-        self._fused: dict[tuple, Detections] = {}
-        self._pruned_until = -np.inf  # data before this can no longer be re-filtered
-        self._observed: set[tuple] = set()  # groups whose clock evidence was taken
-        self._fresh_group = True
+        self._fresh_group = True  # the group being processed gives clock evidence (first time processed)
         self.counters: dict[str, int] = {
             "frames": 0,
             "too_late": 0,
@@ -331,26 +313,22 @@ class Tracker:
     def step(self, t_now: float) -> None:
         """Process every queued frame (re-filtering as needed) and prune history older than `t_now - history_s`."""
         self.clock.maybe_update(t_now)
+        history = self._history
         new = []
-        horizon = t_now - min(self.cfg.history_s, self.cfg.max_latency_s)
-        oldest_kept = self._pruned_until
         for f in self._pending:
             t = self.clock.correct(f.node_id, f.stamp)
-            if t < horizon or t < oldest_kept - 1e-9 or (t_now - t) > self.cfg.max_latency_s:
+            if history.late(t, t_now):
                 self.counters["too_late"] += 1
                 continue
-            e = _Entry(t, f)
-            key = e.key
-            i = bisect.bisect_left(self._entries, key, key=_entry_key)
-            if i < len(self._entries) and self._entries[i].key == key:
+            e = history.insert(t, f)
+            if e is None:
                 continue  # duplicate
-            self._entries.insert(i, e)
             new.append(e)
             self.counters["frames"] += 1
         self._pending.clear()
         if new:
             self._refilter_from(min(e.t for e in new))
-        self._prune(horizon)
+        history.prune(history.horizon(t_now))
 
     # --------------------------------------------------------------- output
     def tracks_at(self, t: float, *, confirmed_only: bool = False) -> TrackSet:
@@ -400,83 +378,24 @@ class Tracker:
         return self.cfg.coast_timeout_s if tr.confirmed else self.cfg.tentative_timeout_s
 
     def _refilter_from(self, t_new: float) -> None:
-        w = self.cfg.fusion_window_s
-        # first processed group that the new data could change (join it, or come before it)
-        g = len(self._groups)
-        t_join = t_new - w - 1e-12
-        for i, (t0, t1, _) in enumerate(self._groups):
-            if t1 >= t_join:
-                g = i
-                break
-        if g < len(self._groups):
+        """Apply the data from corrected stamp `t_new` on: roll back to the snapshot before the first
+        group it changes, if any, and (re-)process every group from there in capture order."""
+        restored, groups = self._history.rewind(t_new)
+        if restored is not None:
             self.counters["refilters"] += 1
-            self._state = self._snapshots[g]
-            t_start = min(self._groups[g][0], t_new)
-            del self._groups[g:]
-            del self._snapshots[g:]
-        else:
-            t_start = t_new
-        t_min = t_start - 1e-12
-        todo = [e for e in self._entries if e.t >= t_min]
-        if g == len(self._groups) and self._groups:
-            # nothing rolled back: only frames after the last processed group are new (of the
-            # processed groups, only those reaching t_min can hold a frame of todo)
-            last_keys = {k for grp in self._groups if grp[1] >= t_min for k in grp[2]}
-            todo = [e for e in todo if e.key not in last_keys]
-        for group in self._form_groups(todo):
-            self._snapshots.append(self._state.copy())
-            keys = tuple(e.key for e in group)
-            self._groups.append((group[0].t, group[-1].t, keys))
+            self._state = restored
+        for group in groups:
             # clock evidence only from groups not seen before (a re-filter must not count it twice)
-            self._fresh_group = keys not in self._observed
-            self._observed.add(keys)
+            keys, self._fresh_group = self._history.begin(group, self._state)
             self._process(group, keys)
 
-    def _form_groups(self, entries: list[_Entry]) -> list[list[_Entry]]:
-        """Greedy grouping in time order: one frame per node, all within fusion_window_s of the first."""
-        groups: list[list[_Entry]] = []
-        cur: list[_Entry] = []
-        nodes: set[str] = set()  # the nodes of cur
-        for e in entries:
-            node = e.frame.node_id
-            if cur and (e.t - cur[0].t > self.cfg.fusion_window_s or node in nodes):
-                groups.append(cur)
-                cur, nodes = [], set()
-            cur.append(e)
-            nodes.add(node)
-        if cur:
-            groups.append(cur)
-        return groups
+    def _fuse(self, frames: list[NodeFrame], stamps: list[float]) -> Detections:
+        return fuse_frames(frames, stamps, self.fusion, self.solver)
 
-    def _prune(self, horizon: float) -> None:
-        n = 0
-        while n < len(self._groups) and self._groups[n][1] < horizon:
-            n += 1
-        if n:
-            self._pruned_until = max(self._pruned_until, self._groups[n - 1][1] + self.cfg.fusion_window_s)
-            dropped = set(k for grp in self._groups[:n] for k in grp[2])
-            # entries, and the entry keys of every group key, are in key order (by time): only
-            # those up to the newest dropped time t_drop can be dropped ones
-            t_drop = max(grp[1] for grp in self._groups[:n])
-            del self._groups[:n]
-            del self._snapshots[:n]
-            i = bisect.bisect_right(self._entries, t_drop, key=_entry_t)
-            self._entries = [e for e in self._entries[:i] if e.key not in dropped] + self._entries[i:]
-            for k in [k for k in self._fused if k[0][0] <= t_drop and not dropped.isdisjoint(k)]:
-                del self._fused[k]
-            self._observed -= {k for k in self._observed if k[0][0] <= t_drop and not dropped.isdisjoint(k)}
-
-    def _detections(self, group: list[_Entry], keys: tuple) -> Detections:
-        d = self._fused.get(keys)
-        if d is None:
-            d = fuse_frames([e.frame for e in group], [e.t for e in group], self.fusion, self.solver)
-            self._fused[keys] = d
-        return d
-
-    def _process(self, group: list[_Entry], keys: tuple) -> None:
+    def _process(self, group: list[Entry], keys: tuple) -> None:
         """One group: predict to its time, associate, update, birth, delete."""
         self.counters["groups"] += 1
-        det = self._detections(group, keys)
+        det = self._history.fused_detections(group, keys, self._fuse)
         st = self._state
         t = det.stamp
         cfg = self.cfg
@@ -589,40 +508,12 @@ class Tracker:
         """EKF/IMM update of every matched (track, detection) pair, batched; yaw_gates: per pair, the
         yaw gate's outcome and innovation at the predicted state (`_yaw_gates`)."""
         cfg = self.cfg
-        # clock evidence (clock.py): a node's detection against another node's two
-        # detections of the same track that bracket it in time, interpolated
-        evidence = self.clock.estimate and self._fresh_group
-        # the tracks' detection history (`Track.recent`) feeds only this evidence: not kept without
-        # clock estimation (`ClockOffsets.estimate`, fixed for a tracker's life)
+        # clock evidence (clock.py): a node's detection against another node's two detections of the
+        # same track that bracket it in time, interpolated; the tracks' detection history
+        # (`Track.recent`) feeds only this evidence: not kept without clock estimation
+        # (`ClockOffsets.estimate`, fixed for a tracker's life)
         if self.clock.estimate:
-            n_members = len(det.members)
-            for tr, j in pairs:
-                if n_members <= j:
-                    continue
-                yaw, v = tr.x.item(2), tr.x.item(3)
-                u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
-                recent = tr.recent
-                take = tr.confirmed and evidence
-                for m in det.members[j]:
-                    node, stamp = m.node_id, m.stamp
-                    hist = recent.get(node, ())  # a tuple of <= 3 detections
-                    if take and hist:
-                        # the velocity the track had before the earliest of these detections:
-                        # independent of their noise (a velocity that already saw them is correlated with it)
-                        t1, p1, C1, u1 = hist[-1]
-                        span = m.stamp - t1
-                        if 0.0 < span <= _PAIR_GAP_S:
-                            for other, ohist in tr.recent.items():
-                                if other == m.node_id:
-                                    continue
-                                for ti, pi, Ci, _ in ohist:
-                                    if t1 < ti < m.stamp:
-                                        w = (ti - t1) / span
-                                        pj = (1.0 - w) * p1 + w * m.position
-                                        Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
-                                        self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
-                    if not hist or hist[-1][0] <= stamp:
-                        recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-3:]
+            self.clock.observe_tracks(pairs, det.members, self._fresh_group)
         # what the yaw gate of every pair means first (`_yaw_usable`: it may flip a track's heading
         # or open its yaw variance; each pair touches only its own track)
         yaw_ok = [self._yaw_usable(tr, gate, nu) for (tr, _), (gate, nu) in zip(pairs, yaw_gates)]

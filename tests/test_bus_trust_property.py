@@ -123,7 +123,7 @@ def test_one_robot_state_stops_the_planner_for_at_most_one_cycle(forged: RobotSt
     """The CL believes a RobotState only through its screen; the planner is
     stepped on the believed state. After one injected state of any content the
     next plans are made from the real bed's pose."""
-    from central_layer.node import robot_pose_at
+    from central_layer.delay_compensation import robot_pose_at
 
     loop = PerceptionLoop(SITE)
     believed = None
