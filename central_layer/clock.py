@@ -57,6 +57,13 @@ _MIN_ARRIVALS = 10
 _ARRIVAL_QUANTILE = 0.02
 _FORGET = 0.8
 _PAIR_GATE_CHI2 = 6.6  # 1 dof, 99 %
+# Ridge on the relative corrections (s^-1 units of sqrt(information)): fixes the gauge the
+# relative offsets leave free, far below any pair's weight sqrt(_MIN_INFO) ~ 77.
+_GAUGE_RIDGE = 1e-3
+# Gauge hypotheses whose L1 deviation from the configuration is within this (s) are ties.
+_TIE_TOL_S = 1e-3
+# Arrival latencies kept per node for the causality bound (at 10 Hz: 40 s).
+_ARRIVALS_KEPT = 400
 _MIN_INFO = 6.0e3  # s^-2: relative offset standard deviation <= ~13 ms before it is used
 # Longest span of two detections of one node interpolated for clock offsets (s).
 _PAIR_GAP_S = 0.25
@@ -66,7 +73,7 @@ _RECENT_PER_NODE = 3
 
 @dataclass
 class _NodeStats:
-    arrivals: deque = field(default_factory=lambda: deque(maxlen=400))  # arrival - raw stamp (s)
+    arrivals: deque = field(default_factory=lambda: deque(maxlen=_ARRIVALS_KEPT))  # arrival - raw stamp (s)
 
 
 @dataclass
@@ -266,7 +273,7 @@ class ClockOffsets:
             for r, ((i, j), (d, info)) in enumerate(rel.items()):
                 w = np.sqrt(info)
                 A[r, idx[i]], A[r, idx[j]], y[r] = w, -w, w * d * gains[(i, j)]
-            A[len(rel):] = 1e-3 * np.eye(len(nodes))
+            A[len(rel):] = _GAUGE_RIDGE * np.eye(len(nodes))
             rho = np.linalg.lstsq(A, y, rcond=None)[0]
         r = {n: self.offset(n) + self.gain * float(rho[idx[n]]) for n in nodes}
         # 2. absolute gauge: o_i = r_i + c, c from the causal L1 hypothesis
@@ -294,7 +301,7 @@ class ClockOffsets:
         if not feasible:
             return float(c_min)
         best = min(cost(c) for c in feasible)
-        ties = [c for c in feasible if cost(c) <= best + 1e-3]
+        ties = [c for c in feasible if cost(c) <= best + _TIE_TOL_S]
         if bounds:
             return float(min(ties))  # smaller common shift = smaller latencies
         return float(min(ties, key=abs))

@@ -107,6 +107,10 @@ def _torso_maps(Q: int) -> np.ndarray:
     return np.repeat(_YAW_MAP[None], Q, 0)
 
 
+# Jitter added to each covariance before it is inverted (m^2): keeps a singular one invertible.
+_COV_JITTER_M2 = 1e-9
+
+
 def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     """Merge K Gaussian constraints per joint: mean (K, 17, 3), cov (K, 17, 3, 3), valid (K, 17).
 
@@ -114,7 +118,7 @@ def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     Returns mean (17, 3), cov (17, 3, 3), valid (17,) (identity cov, zero mean where invalid).
     """
     eye = np.eye(3)
-    info = np.linalg.inv(cov + 1e-9 * eye) * valid[..., None, None]
+    info = np.linalg.inv(cov + _COV_JITTER_M2 * eye) * valid[..., None, None]
     L = info.sum(axis=0)
     v = valid.any(axis=0)
     L = np.where(v[:, None, None], L, eye)

@@ -41,6 +41,8 @@ from schemas.geometry import HallwayGeometry
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
+# Latency samples kept per node for the Health message's median (at 10 Hz: 20 s).
+_LATENCY_SAMPLES = 200
 
 
 def _s_to_ns(t: float) -> int:
@@ -56,7 +58,7 @@ class NodeStatus:
     last_capture: float = -np.inf
     frames: int = 0
     bad: int = 0
-    latency: deque = field(default_factory=lambda: deque(maxlen=200))  # arrival - corrected capture (s)
+    latency: deque = field(default_factory=lambda: deque(maxlen=_LATENCY_SAMPLES))  # arrival - corrected capture (s)
 
 
 class PerceptionLoop:

@@ -61,6 +61,20 @@ STOP_TAU_S = 0.2
 # and out of it (split evenly: restart steadily / as a manoeuvre). Measured on
 # `bench delay`: larger rates into it drag steady walkers' extrapolations back.
 STOP_RATES_HZ = (0.05, 1.0)
+# Slack of the output's age comparisons (s): absorbs float rounding of stamp differences only.
+_TIME_EPS_S = 1e-9
+# Yaw gate rejections in a row after which the track's heading, not the detections, is taken to be wrong.
+_YAW_REJECTS_TO_REVISE = 4
+# A rejected yaw innovation within this of pi is a front/back flip (rad).
+_FLIP_TOL_RAD = np.pi / 4
+# Heading variance a wrong heading is opened to when it is not a flip (rad^2): (90 deg)^2.
+_OPENED_YAW_VAR = (np.pi / 2) ** 2
+# Heading variance of a track born without a usable yaw (rad^2): any heading.
+_UNKNOWN_YAW_VAR = np.pi**2
+# A track moving backwards faster than this (m/s) and by more than this many sds of its speed
+# has its heading reversed (canonical heading: people walk forwards).
+_BACKWARD_MIN_SPEED_MPS = 0.2
+_BACKWARD_SIGMAS = 2.0
 
 
 def _scatter(trs: list, xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:
@@ -341,8 +355,8 @@ class Tracker:
             tr
             for tr in st.tracks
             if (tr.confirmed or not confirmed_only)
-            and t - tr.last_update <= self._timeout(tr) + 1e-9
-            and newest - tr.last_update <= self.cfg.output_coast_s + 1e-9
+            and t - tr.last_update <= self._timeout(tr) + _TIME_EPS_S
+            and newest - tr.last_update <= self.cfg.output_coast_s + _TIME_EPS_S
         ]
         if not trs or st.t is None:
             return TrackSet.empty(t)
@@ -451,7 +465,7 @@ class Tracker:
         x = np.array([det.position[j, 0], det.position[j, 1], det.yaw[j] if yaw_ok else 0.0, 0.0, 0.0])
         P = np.zeros((5, 5))
         P[:2, :2] = det.position_cov[j]
-        P[2, 2] = det.yaw_var[j] if yaw_ok else np.pi**2
+        P[2, 2] = det.yaw_var[j] if yaw_ok else _UNKNOWN_YAW_VAR
         P[3, 3] = cfg.init_speed_sigma**2
         P[4, 4] = cfg.init_omega_sigma**2
         M = len(self._noise[int(det.cls[j])])
@@ -492,13 +506,13 @@ class Tracker:
             tr.yaw_rejects = 0
             return True
         tr.yaw_rejects += 1
-        if tr.yaw_rejects < 4:
+        if tr.yaw_rejects < _YAW_REJECTS_TO_REVISE:
             return False
-        if abs(_wrap(nu_yaw - np.pi)) < np.pi / 4:
+        if abs(_wrap(nu_yaw - np.pi)) < _FLIP_TOL_RAD:
             self._flip(tr)
         else:
             Ps = tr.Ps.copy()
-            Ps[:, 2, 2] = np.maximum(Ps[:, 2, 2], (np.pi / 2) ** 2)
+            Ps[:, 2, 2] = np.maximum(Ps[:, 2, 2], _OPENED_YAW_VAR)
             tr.set_models(tr.xs, Ps, tr.mu)
         tr.yaw_rejects = 0
         return True
@@ -535,7 +549,7 @@ class Tracker:
         for tr in trs:
             # canonical heading: a track clearly moving backwards has its yaw reversed
             v = tr.x.item(3)
-            if v < -0.2 and v < -2.0 * _sqrt(tr.P.item(3, 3)):
+            if v < -_BACKWARD_MIN_SPEED_MPS and v < -_BACKWARD_SIGMAS * _sqrt(tr.P.item(3, 3)):
                 self._flip(tr)
             tr.hits += 1
             tr.last_update = max(tr.last_update, t)
