@@ -7,9 +7,11 @@ One Zenoh session (`schemas.bus.Bus`, process "central", source "cl"):
 - publishes `Tracks` at `[central] publish_rate_hz` (>= 10 Hz), extrapolated
   to the publish time (`central_layer.perception_node.PerceptionLoop`);
 - runs the planner (`central_layer.planning.planner.Planner.step`) at
-  `[central] planner_rate_hz` once a fresh robot state has been received and
-  publishes `PlanCommand` (header.capture_ns = capture stamp of the oldest
-  perception data the plan used), signed with `central.command_key` when
+  `[central] planner_rate_hz` once a fresh robot state has been received, from
+  the people extrapolated to the plan time and the bed's pose rolled forward
+  to it (`central_layer.delay_compensation`), and publishes `PlanCommand`
+  (header.capture_ns = capture stamp of the oldest perception data the plan
+  used), signed with `central.command_key` when
   set (Ed25519 in the Zenoh attachment, `schemas.signing`: the bridges obey
   only what the key holder signed);
 - watches liveliness: nodes coming and going change coverage, never the

@@ -17,13 +17,14 @@ whose corrected capture stamps lie within `fusion_window_s`):
        occlusions keep their identity; tracks older than `output_coast_s`
        are kept for re-association but not published).
 
-Delay compensation: each frame is applied at its own capture time, corrected
-for its node's clock offset (`clock.ClockOffsets`). Frames arrive in any
-order: the tracker keeps the frames and a snapshot of the track set before
-each processed group for `history_s`; a frame older than data already used
-rolls the track set back to the snapshot before the first affected group and
-re-filters every later group in capture order, so the result equals the one
-of in-order arrival. Outputs are extrapolated to the query time
+Delay compensation (the whole method: `delay_compensation`): each frame is
+applied at its own capture time, corrected for its node's clock offset
+(`clock.ClockOffsets`). Frames arrive in any order: the tracker keeps the
+frames and a snapshot of the track set before each processed group for
+`history_s` (`delay_compensation.CaptureHistory`); a frame older than data
+already used rolls the track set back to the snapshot before the first
+affected group and re-filters every later group in capture order, so the
+result equals the one of in-order arrival. Outputs are extrapolated to the query time
 (`tracks_at(t)`) by the IMM prediction: the model-probability-weighted mix of
 the CVTR and the stopping extrapolations, so a person the data show slowing
 down is not carried on at walking speed through the delay and publish horizon.
