@@ -428,10 +428,17 @@ class Tracker:
             matched_det[cols] = True
         if pairs:
             self._update_all(pairs, yaw_gates, det, t)
-        # births: an unmatched detection inside the gate of an existing track of its class is a
-        # second detection of that object (e.g. a node's split or duplicate person), not a new one
-        # (a detection is in at most one pair: none is unmatched when every one is)
-        unmatched = np.flatnonzero(~matched_det).tolist() if len(pairs) < det.n else []
+        self._births(det, matched_det, len(pairs), t)
+        self._delete_lost(t)
+
+    def _births(self, det: Detections, matched_det: np.ndarray, n_pairs: int, t: float) -> None:
+        """A tentative track for every detection no track matched (matched_det (N,), n_pairs pairs)
+        that scores at least birth_min_score and lies outside the gate of every existing track of its
+        class: one inside is a second detection of that object (e.g. a node's split or duplicate
+        person), not a new one."""
+        st, cfg = self._state, self.cfg
+        # a detection is in at most one pair: none is unmatched when every one is
+        unmatched = np.flatnonzero(~matched_det).tolist() if n_pairs < det.n else []
         taken = [tr for tr in st.tracks if tr.hits > 1] if unmatched else []
         for j in unmatched:
             if det.score[j] < cfg.birth_min_score:
@@ -449,16 +456,19 @@ class Tracker:
             st.tracks.append(self._birth(det, j, t, st.next_id))
             st.next_id += 1
             self.counters["births"] += 1
-        # deletions
+
+    def _delete_lost(self, t: float) -> None:
+        """Delete the tracks not updated within their timeout at `t`, whose position sd exceeds
+        max_pos_sigma_m, or whose state is not finite."""
         keep = []
-        for tr in st.tracks:
+        for tr in self._state.tracks:
             stale = t - tr.last_update > self._timeout(tr)
-            lost = _sqrt(max(tr.P.item(0, 0), tr.P.item(1, 1))) > cfg.max_pos_sigma_m
+            lost = _sqrt(max(tr.P.item(0, 0), tr.P.item(1, 1))) > self.cfg.max_pos_sigma_m
             if stale or lost or not all(map(math.isfinite, tr.x.tolist())):
                 self.counters["deletions"] += 1
                 continue
             keep.append(tr)
-        st.tracks = keep
+        self._state.tracks = keep
 
     def _birth(self, det: Detections, j: int, t: float, tid: int) -> Track:
         cfg = self.cfg
