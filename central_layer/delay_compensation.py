@@ -33,9 +33,12 @@ be off. The robot's own state arrives late too. The method, in five steps:
 
 4. **Extrapolation to publish time.** Published tracks and the planner's
    people are the filter's state predicted, without changing the filter, to
-   the publish (or plan) time `t_now`: the IMM mix of the CVTR and stopping
-   models, `x(t_now) = sum_m mu_m f_m(x_m, t_now - t)` (`tracker.Tracker.tracks_at`),
-   so the delay between capture and use is bridged by the motion model.
+   the publish (or plan) time `t_now` by `dt = t_now - t`: the IMM prediction
+   (models mixed by the switching rates over dt, each model's CVTR or
+   stopping prediction `x_m(t_now) = f_m(x_m0, dt)`, combined by the predicted
+   model probabilities c_m: `x = sum_m c_m x_m`; `tracker.Tracker.tracks_at`,
+   `imm.predict_combined`), so a person the data show stopping is not carried
+   on at walking speed through the delay.
 
 5. **The robot's own state rolled forward.** The bed's reported pose, stamped
    `t_s` by its bridge, is rolled forward to the plan time `t_now` with the
