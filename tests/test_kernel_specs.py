@@ -952,6 +952,83 @@ MEMBER_MEANS = Pair(
 )
 
 
+def _table_case(seed: int):
+    """30 rows (80 % persons) in 16 clusters, each non-empty; 10 % of the rows sent no views."""
+    rng = np.random.default_rng(seed)
+    n, N = 30, 16
+    cid = np.concatenate([np.arange(N), rng.integers(0, N, n - N)])
+    rng.shuffle(cid)
+    is_p = rng.random(n) < 0.8
+    person = np.full(n, -1, np.int64)
+    person[is_p] = np.arange(is_p.sum())
+    P = int(is_p.sum())
+    yaw, yv, p_score = rng.uniform(-3, 3, n), rng.uniform(0.01, 1, n), rng.random(P)
+    views = rng.random(n) < 0.9
+    c_cls = rng.integers(0, 2, N)
+    joints, jv = rng.normal(size=(P, 17, 3)), rng.random((P, 17)) < 0.8
+    return yaw, yv, p_score, person, cid.astype(np.int64), views, c_cls.astype(np.int64), 0, joints, jv
+
+
+def _cluster_table_kernel(case):
+    N, P = case[6].shape[0], case[2].shape[0]
+    ws, wc, wsum, best = (np.empty(N) for _ in range(4))
+    count, mv, q_of = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(P, np.int64)
+    out_j, out_jv = np.empty((N, 17, 3)), np.empty((N, 17), bool)
+    Q = fusion_kernel.cluster_table(*case, ws, wc, wsum, best, count, out_j, out_jv, mv, q_of)
+    return Q, ws, wc, wsum, best, count, out_j, out_jv, mv[:Q], q_of
+
+
+def _check_cluster_table(got, want, case):
+    assert got[0] == want[0] and got[0] > 0  # fused clusters occur
+    for k in (1, 2, 3):
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-12, atol=1e-12)
+    for k in (4, 5, 6, 7, 8, 9):
+        np.testing.assert_array_equal(got[k], want[k])
+    assert np.any(want[5] == 1)  # one-person clusters occur too
+
+
+CLUSTER_TABLE = Pair(
+    "central_layer.fusion_kernel.cluster_table",
+    _cluster_table_kernel,
+    lambda c: fusion_kernel_spec.cluster_table(*c),
+    _check_cluster_table,
+    tuple((f"seed{s}", functools.partial(_table_case, s)) for s in range(4)),
+)
+
+
+def _multiview_case(with_nodes: bool):
+    """12 clusters, 7 fused; cluster 0 without yaw information, cluster 1 with too little; three
+    unusable MLE yaws (NaN, variance 0, variance inf)."""
+    rng = np.random.default_rng(7)
+    N, Q = 12, 7
+    ws, wc, wsum = rng.normal(size=N), rng.normal(size=N), rng.uniform(0.5, 50, N)
+    wsum[0] = 0.0
+    wsum[1] = 0.2
+    mv_cluster = rng.choice(np.arange(2, N), Q, replace=False).astype(np.int64)
+    ok = rng.random(Q) < 0.8
+    pos, joints, valid = rng.normal(size=(Q, 2)), rng.normal(size=(Q, 17, 3)), rng.random((Q, 17)) < 0.7
+    yaw, yaw_var = rng.uniform(-np.pi, np.pi, Q), rng.uniform(1e-3, 0.5, Q)
+    yaw[0], yaw_var[1], yaw_var[2] = np.nan, 0.0, np.inf
+    out_p, out_j, out_jv = rng.normal(size=(N, 2)), rng.normal(size=(N, 17, 3)), rng.random((N, 17)) < 0.5
+    return mv_cluster, ok, pos, joints, valid, yaw, yaw_var, 0.08**2, with_nodes, out_p, out_j, out_jv, ws, wc, wsum
+
+
+def _merge_multiview_kernel(case):
+    outs = tuple(np.array(a, copy=True) for a in case[9:])
+    fusion_kernel.merge_multiview(*case[:9], *outs)
+    return outs
+
+
+MERGE_MULTIVIEW = Pair(
+    "central_layer.fusion_kernel.merge_multiview",
+    _merge_multiview_kernel,
+    lambda c: fusion_kernel_spec.merge_multiview(*c),
+    _check_arrays_equal,
+    (("with-nodes-some-flipped", functools.partial(_multiview_case, True)),
+     ("in-place-of-nodes", functools.partial(_multiview_case, False))),
+)
+
+
 # ---------------------------------------------------------------- central_layer.fusion_kernel (cross-node clustering)
 def _clustering_case(seed: int):
     rng = np.random.default_rng(seed)
@@ -1177,7 +1254,7 @@ PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, R
          BACKPROJECT, CLUSTER,                                                                     # edge_node
          TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
          GATED, DETECTION_ROWS, CLUSTERING, SKELETON_POSES, FRAME_ROWS, DISJOINT_PAIRS,           # fusion_kernel
-         CLUSTER_YAWS, MEMBER_MEANS,
+         CLUSTER_YAWS, MEMBER_MEANS, CLUSTER_TABLE, MERGE_MULTIVIEW,
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

@@ -2,9 +2,9 @@
 `floor_cov`), the gated pair costs (`gated_costs`), the cross-node clustering (`information`,
 `merge_node`, driven by `association.cluster_rows`: the same node-by-node merge with array
 operations), the rows' layout (`frame_rows`), the disjoint-pair shortcut (`disjoint_pairs`), the
-clusters' yaws (`cluster_yaws`), the fused persons' member means (`member_means`) and the fused
-skeletons' poses (`skeleton_poses`). Test-only. (`cluster_table`, `merge_multiview` and
-`disjoint_track_pairs` are still held to inline numpy in tests/test_cl_fusion_kernel.py.)
+clusters' sums and selections (`cluster_table`), the multi-view MLE's merge (`merge_multiview`),
+the clusters' yaws (`cluster_yaws`), the fused persons' member means (`member_means`) and the
+fused skeletons' poses (`skeleton_poses`). Test-only.
 """
 
 from __future__ import annotations
@@ -144,3 +144,57 @@ def member_means(q_of, joints, stature, bone_ratio, sigma_frac: float, sigma_min
     st = onehot @ stature / cnt
     bl = st[:, None] * np.asarray(bone_ratio)[None]
     return bool(np.all(np.isfinite(st) & (st > 0))), init, st, bl, np.maximum(sigma_min, sigma_frac * bl)
+
+
+def cluster_table(yaw, yaw_var, person_score, person, cid, has_views, c_cls, person_cls: int, joints, joints_valid):
+    """(Q, ws, wc, wsum, best, count (N,), out_j (N, 17, 3), out_jv (N, 17), mv_cluster (Q,), q_of (P,))
+    of rows (n,) clustered into N clusters (`fusion_kernel.cluster_table`), every cluster non-empty:
+    w = 1 / yaw_var, ws = sum w sin(yaw), wc = sum w cos(yaw), wsum = sum w, best = max score (a
+    robot row, person -1, scores 1), count = rows; a one-person cluster's skeleton, else zeros; the
+    fused clusters (person_cls, several rows, all with views) in cluster order, and each person's
+    fused person (-1: none)."""
+    n, N = cid.shape[0], c_cls.shape[0]
+    onehot = np.zeros((N, n))
+    onehot[cid, np.arange(n)] = 1.0
+    w = 1.0 / yaw_var
+    is_p = person >= 0
+    score = np.ones(n)
+    score[is_p] = person_score[person[is_p]]
+    best = np.array([score[cid == c].max() for c in range(N)])
+    count = onehot.sum(axis=1).astype(np.int64)
+    first = np.array([np.flatnonzero(cid == c)[0] for c in range(N)], np.int64)
+    single = np.flatnonzero((count == 1) & is_p[first])
+    out_j, out_jv = np.zeros((N,) + joints.shape[1:]), np.zeros((N, joints_valid.shape[1]), bool)
+    out_j[single], out_jv[single] = joints[person[first[single]]], joints_valid[person[first[single]]]
+    mv = np.flatnonzero((count > 1) & (c_cls == person_cls) & (onehot @ ~np.asarray(has_views, bool) == 0))
+    q_of_cluster = np.full(N, -1, np.int64)
+    q_of_cluster[mv] = np.arange(mv.size)
+    q_of = np.full(int(person_score.shape[0]), -1, np.int64)
+    q_of[person[is_p]] = q_of_cluster[cid[is_p]]
+    return (mv.size, onehot @ (w * np.sin(yaw)), onehot @ (w * np.cos(yaw)), onehot @ w, best, count, out_j, out_jv,
+            mv, q_of)
+
+
+def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_floor_var: float, with_nodes: bool,
+                    out_p, out_j, out_jv, ws, wc, wsum):
+    """New (out_p, out_j, out_jv, ws, wc, wsum) after the multi-view MLE of the fused persons
+    (`fusion_kernel.merge_multiview`): where ok, fused person q gives cluster mv_cluster[q] its
+    position and skeleton; its yaw, if finite with yaw_var > 0, enters the circular-mean sums with
+    w = 1 / (yaw_var + yaw_floor_var), added to the nodes' (with_nodes; as y + pi where
+    wsum > 0 and (sin y, cos y) . (ws, wc) < 0) or in place of them."""
+    out_p, out_j, out_jv, ws, wc, wsum = (np.array(a, copy=True) for a in (out_p, out_j, out_jv, ws, wc, wsum))
+    q = np.flatnonzero(ok)
+    c = mv_cluster[q]
+    out_p[c], out_j[c], out_jv[c] = position[q], joints[q], valid[q]
+    ym, yvm = yaw[q], yaw_var[q]
+    good = np.isfinite(ym) & np.isfinite(yvm) & (yvm > 0)
+    c, ym, wm = c[good], ym[good], 1.0 / (yvm[good] + yaw_floor_var)
+    if with_nodes:
+        flip = (wsum[c] > 0) & (np.sin(ym) * ws[c] + np.cos(ym) * wc[c] < 0)
+        ym = np.where(flip, ym + np.pi, ym)
+        ws[c] += wm * np.sin(ym)
+        wc[c] += wm * np.cos(ym)
+        wsum[c] += wm
+    else:
+        ws[c], wc[c], wsum[c] = wm * np.sin(ym), wm * np.cos(ym), wm
+    return out_p, out_j, out_jv, ws, wc, wsum
