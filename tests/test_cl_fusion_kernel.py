@@ -1,5 +1,5 @@
-"""The compiled association / fusion kernels (`central_layer.fusion_kernel`) against numpy references
-(the cross-node clustering against its specification: tests/test_kernel_specs.py)."""
+"""The association / fusion cores around the compiled kernels (`central_layer.fusion_kernel`): assignment
+properties and fuse_frames (each kernel against its numpy specification: tests/test_kernel_specs.py)."""
 
 import numpy as np
 import pytest

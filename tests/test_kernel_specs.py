@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 
 from central_layer import ekf, fusion_kernel, imm, tracking_kernel
 from central_layer.association import cluster_across_nodes, cluster_rows, gated_costs
@@ -923,7 +924,8 @@ def _members(n_fused: int):
     """8 node persons of 3 fused ones (-1: none); n_fused 4: a fused person without members."""
     rng = np.random.default_rng(2)
     q_of = np.array([0, 1, -1, 1, 0, 2, -1, 1], np.int64)
-    return q_of, rng.normal(size=(8, 17, 3)), rng.uniform(1.5, 1.9, 8), np.array(BONE_RATIO, float), 0.05, 0.015, n_fused
+    joints, stature = rng.normal(size=(8, 17, 3)), rng.uniform(1.5, 1.9, 8)
+    return q_of, joints, stature, np.array(BONE_RATIO, float), 0.05, 0.015, n_fused
 
 
 def _member_means_kernel(case):
@@ -1026,6 +1028,65 @@ MERGE_MULTIVIEW = Pair(
     _check_arrays_equal,
     (("with-nodes-some-flipped", functools.partial(_multiview_case, True)),
      ("in-place-of-nodes", functools.partial(_multiview_case, False))),
+)
+
+
+def _assignment_case(seed: int):
+    """A full Hungarian assignment of random costs with random admissible entries."""
+    rng = np.random.default_rng(seed)
+    N, M = (int(v) for v in rng.integers(1, 9, 2))
+    adm = rng.random((N, M)) < 0.5
+    rows, cols = linear_sum_assignment(rng.uniform(0, 10, (N, M)))
+    return rows.astype(np.int64), cols.astype(np.int64), adm
+
+
+def _split_kernel(case):
+    rows, cols, adm = case
+    pairs = np.empty((rows.size, 2), np.int64)
+    free_r, free_c = np.empty(adm.shape[0], bool), np.empty(adm.shape[1], bool)
+    k = fusion_kernel.split_assignment(rows, cols, adm, pairs, free_r, free_c)
+    return k, pairs[:k], free_r, free_c
+
+
+SPLIT_ASSIGNMENT = Pair(
+    "central_layer.fusion_kernel.split_assignment",
+    _split_kernel,
+    lambda c: fusion_kernel_spec.split_assignment(*c),
+    _check_arrays_equal,
+    tuple((f"seed{s}", functools.partial(_assignment_case, s)) for s in range(5)),
+)
+
+
+def _track_case(seed: int, c: int):
+    """Tracks and detections well separated (even seeds) or crowded (odd: two class-0 detections
+    near each track); the gate of class c."""
+    rng = np.random.default_rng(seed)
+    crowded = seed % 2 == 1
+    K_ = int(rng.integers(1, 8))
+    x = np.zeros((K_, 5))
+    x[:, :2] = rng.uniform(0, 0.5 if crowded else 30.0, (K_, 2))
+    A = rng.normal(size=(K_, 5, 5)) * 0.1
+    P = A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(5)
+    near = np.arange(2 * K_) % K_ if crowded else rng.permutation(K_)[: rng.integers(0, K_ + 1)]
+    pos = x[near, :2] + rng.normal(0, 0.02, (near.size, 2))
+    cls = np.zeros(near.size, np.int64) if crowded else rng.integers(0, 2, near.size)
+    return x, P, pos, covs(rng, near.size, scale=0.1), cls, c, 13.8
+
+
+def _track_pairs_kernel(case):
+    K_ = case[0].shape[0]
+    rows, cols = np.empty(K_, np.int64), np.empty(K_, np.int64)
+    k = fusion_kernel.disjoint_track_pairs(*case, rows, cols)
+    return k, rows[:max(k, 0)], cols[:max(k, 0)]
+
+
+DISJOINT_TRACK_PAIRS = Pair(
+    "central_layer.fusion_kernel.disjoint_track_pairs",
+    _track_pairs_kernel,
+    lambda c: fusion_kernel_spec.disjoint_track_pairs(*c),
+    _check_disjoint,
+    tuple((f"{'crowded' if s % 2 else 'separated'}-seed{s}-class{c}", functools.partial(_track_case, s, c))
+          for s in range(8) for c in (0, 1)),
 )
 
 
@@ -1254,7 +1315,7 @@ PAIRS = (NEWTON, DERIVATIVES, FACTOR_SOLVE, CENTRES, QUADRATIC, CENTRED, INV3, R
          BACKPROJECT, CLUSTER,                                                                     # edge_node
          TRANSITION, WRAP, PREDICT, UPDATE, COMBINE, YAW_GATE,                                     # tracking_kernel
          GATED, DETECTION_ROWS, CLUSTERING, SKELETON_POSES, FRAME_ROWS, DISJOINT_PAIRS,           # fusion_kernel
-         CLUSTER_YAWS, MEMBER_MEANS, CLUSTER_TABLE, MERGE_MULTIVIEW,
+         CLUSTER_YAWS, MEMBER_MEANS, CLUSTER_TABLE, MERGE_MULTIVIEW, SPLIT_ASSIGNMENT, DISJOINT_TRACK_PAIRS,
          ROLLOUT, FIELD, CLEARANCE, FIRST_SAFE)                                                    # planning
 _CASES = [pytest.param(p, build, id=f"{p.kernel.rsplit('.', 1)[1]}-{cid}") for p in PAIRS for cid, build in p.cases]
 

@@ -1,10 +1,11 @@
 """Numpy specification of `central_layer.fusion_kernel`: the detections' rows (`detection_rows`,
 `floor_cov`), the gated pair costs (`gated_costs`), the cross-node clustering (`information`,
 `merge_node`, driven by `association.cluster_rows`: the same node-by-node merge with array
-operations), the rows' layout (`frame_rows`), the disjoint-pair shortcut (`disjoint_pairs`), the
-clusters' sums and selections (`cluster_table`), the multi-view MLE's merge (`merge_multiview`),
-the clusters' yaws (`cluster_yaws`), the fused persons' member means (`member_means`) and the
-fused skeletons' poses (`skeleton_poses`). Test-only.
+operations; `split_assignment`), the rows' layout (`frame_rows`), the disjoint-pair shortcuts
+(`disjoint_pairs`, `disjoint_track_pairs`), the clusters' sums and selections (`cluster_table`),
+the multi-view MLE's merge (`merge_multiview`), the clusters' yaws (`cluster_yaws`), the fused
+persons' member means (`member_means`) and the fused skeletons' poses (`skeleton_poses`).
+Test-only.
 """
 
 from __future__ import annotations
@@ -198,3 +199,22 @@ def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_f
     else:
         ws[c], wc[c], wsum[c] = wm * np.sin(ym), wm * np.cos(ym), wm
     return out_p, out_j, out_jv, ws, wc, wsum
+
+
+def split_assignment(rows, cols, admissible):
+    """(k, pairs (k, 2), free_r (N,), free_c (M,)) of a full assignment rows (K,), cols (K,) on
+    admissible (N, M) (`fusion_kernel.split_assignment`): its admissible pairs in the given order,
+    and the rows and columns no admissible pair matched."""
+    keep = admissible[rows, cols]
+    free_r, free_c = np.ones(admissible.shape[0], bool), np.ones(admissible.shape[1], bool)
+    free_r[rows[keep]] = False
+    free_c[cols[keep]] = False
+    return int(keep.sum()), np.column_stack([rows[keep], cols[keep]]), free_r, free_c
+
+
+def disjoint_track_pairs(x, P, pos, cov, cls, c: int, gate_chi2: float):
+    """`disjoint_pairs` of the gate of tracks x (K, n), P (K, n, n) against the detections of class c
+    (`fusion_kernel.disjoint_track_pairs`): pair (i, d) admissible if cls[d] == c and
+    d^2 <= gate_chi2 (`association.mahalanobis_cost` of the tracks' positions; no distance gate)."""
+    d2, _ = mahalanobis_cost(x[:, :2], P[:, :2, :2], pos, cov)
+    return disjoint_pairs((d2 <= gate_chi2) & (cls == c)[None, :])
