@@ -154,8 +154,8 @@ def _argmax(w):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _combine_one(xs, Ps, w, x, P, d):  # pragma: no cover - compiled
-    """One track's IMM combination (the specification's `combine`): xs (M, 5), Ps (M, 5, 5), w (M,) (sum 1) -> x (5,), P (5, 5)
-    (d (5,) scratch).
+    """One track's IMM combination (the specification's `combine`): xs (M, 5), Ps (M, 5, 5),
+    w (M,) (sum 1) -> x (5,), P (5, 5) (d (5,) scratch).
 
     x = ref + sum_i w_i wrap(x_i - ref) on the yaw (ref: the yaw of the heaviest model, result
     wrapped), plain weighted mean elsewhere;
