@@ -6,7 +6,7 @@ stop, turn or sidestep (a high-noise CVTR model follows that without losing
 the track). The IMM (Blom and Bar-Shalom 1988) runs both and weighs them by
 how well each explains the measurements (the tracker adds, for people, a
 third model in which speed and turn rate decay: someone coming to a stop,
-`ekf.damped_step`). M models; arrays `xs (M, 5)`,
+the damped model of `ekf.py`). M models; arrays `xs (M, 5)`,
 `Ps (M, 5, 5)`, model probabilities `mu (M,)`.
 
 Model switching is a continuous-time Markov chain with rate matrix `Lam`

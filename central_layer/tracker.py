@@ -6,7 +6,7 @@ whose corrected capture stamps lie within `fusion_window_s`):
     cross-node association + multi-view fusion (fusion.fuse_frames)
     -> predict every track to the group's capture time (people: IMM of three
        EKFs, steady CVTR, manoeuvre CVTR and stopping (speed and turn rate
-       decaying, `ekf.damped_step`); robot: steady and manoeuvre; `imm.py` /
+       decaying, the damped model of `ekf.py`); robot: steady and manoeuvre; `imm.py` /
        `ekf.py`, run as compiled kernels on all tracks of a class at once,
        `tracking_kernel.py`)
     -> gated Hungarian assignment tracks <-> measurements (per class: people, robot)
@@ -54,7 +54,7 @@ from schemas.config.tracking import TrackerConfig
 # Yaw variance that makes a [x, y, yaw] update a position-only one (rad^2).
 _NO_YAW_VAR = 1.0e8
 # People's third IMM model, "stopping": speed and turn rate decay with this time
-# constant (s; ekf.damped_step), process noise of the steady model. A stop of a
+# constant (s; the damped model of ekf.py), process noise of the steady model. A stop of a
 # 1.2 m/s walker at 1.5 m/s^2 takes 0.8 s; the model predicts most of the
 # remaining distance, v tau, within a few tau.
 STOP_TAU_S = 0.2

@@ -1,9 +1,9 @@
 """Compiled (numba) kernels of the IMM-EKF's per-step numerics, on batched track arrays.
 
 The same mathematics as the numpy specification tests/reference/tracking_kernel_spec.py
-(`predict_batch`, `update_batch`, `combine_batch`, `transition_matrix`) and `ekf.py`
-(`cvtr_step_and_jacobian`, `damped_step`, `process_noise`, `update_batch`), operation for
-operation, track by track and model by model in compiled code; and the tracker's yaw gate of its
+(the IMM's `predict_batch`, `update_batch`, `combine_batch`, `transition_matrix`; the EKF's
+`cvtr_step_and_jacobian`, `damped_step`, `process_noise`, `ekf_update_batch`; the models:
+`ekf.py`), operation for operation, track by track and model by model in compiled code; and the tracker's yaw gate of its
 (track, detection) pairs (`yaw_gate`). K tracks sharing one model set of M models; arrays (all
 float64, C-contiguous):
 
@@ -202,7 +202,7 @@ def _symmetrize(P):  # pragma: no cover - compiled
 @njit(cache=True)
 def _model_step(x, c0, s0, T, tau, small_turn, x1, F):  # pragma: no cover - compiled
     """The CVTR step (tau = inf) or the damped step (tau finite) of x (5,) over T, and its Jacobian:
-    x1 (5,), F (5, 5) (`ekf.cvtr_step_and_jacobian`, `ekf.damped_step`); c0, s0 = cos, sin of x's yaw.
+    x1 (5,), F (5, 5) (the spec's `cvtr_step_and_jacobian`, `damped_step`); c0, s0 = cos, sin of x's yaw.
 
     Damped: g = e^{-T/tau}, T_e = tau (1 - g); CVTR: g = 1, T_e = T. Over T_e:
         yaw' = yaw + omega T_e,  x' = x + v A,  y' = y + v B,  v' = v g,  omega' = omega g,
@@ -260,7 +260,7 @@ def _model_step(x, c0, s0, T, tau, small_turn, x1, F):  # pragma: no cover - com
 @njit(cache=True)
 def _process_noise(c, s, dt, sa, sw, sl, Q):  # pragma: no cover - compiled
     """Discretised process noise Q (5, 5) at heading yaw (c, s = cos yaw, sin yaw) over T = |dt|
-    (`ekf.process_noise`).
+    (the spec's `process_noise`).
 
     q_a = sa^2, q_alpha = sw^2, q_l = sl^2, e = (cos yaw, sin yaw), n = (-sin yaw, cos yaw):
         Q_pos = q_a T^3/3 e e^T + q_l T n n^T,  Q_pos,v = q_a T^2/2 e,  Q_v = q_a T,

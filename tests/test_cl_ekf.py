@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from central_layer import ekf, imm
-from tests.reference import tracking_kernel_spec as imm_spec
+from tests.reference import tracking_kernel_spec as tracking_spec
 
 
 def _fd_jacobian(x, dt, h=1e-6):
@@ -12,7 +12,7 @@ def _fd_jacobian(x, dt, h=1e-6):
     for i in range(5):
         e = np.zeros(5)
         e[i] = h
-        d = ekf.cvtr_step(x + e, dt) - ekf.cvtr_step(x - e, dt)
+        d = tracking_spec.cvtr_step(x + e, dt) - tracking_spec.cvtr_step(x - e, dt)
         d[2] = ekf.wrap_angle(d[2])
         J[:, i] = d / (2 * h)
     return J
@@ -24,7 +24,7 @@ def test_jacobian_matches_finite_differences(omega, dt):
     rng = np.random.default_rng(int(1000 * abs(omega)) + int(100 * dt))
     for _ in range(5):
         x = np.array([rng.normal(), rng.normal(), rng.uniform(-np.pi, np.pi), rng.uniform(-1.5, 1.5), omega])
-        F = ekf.cvtr_jacobian(x, dt)
+        F = tracking_spec.cvtr_jacobian(x, dt)
         assert np.allclose(F, _fd_jacobian(x, dt), atol=2e-6, rtol=1e-5)
 
 
@@ -34,16 +34,16 @@ def test_small_turn_series_is_continuous_with_exact_form():
         w0 = 1e-3 / dt
         x_lo = np.array([1.0, 2.0, 0.4, 1.3, w0 * (1 - 1e-6)])
         x_hi = np.array([1.0, 2.0, 0.4, 1.3, w0 * (1 + 1e-6)])
-        assert np.allclose(ekf.cvtr_step(x_lo, dt), ekf.cvtr_step(x_hi, dt), atol=1e-9)
-        assert np.allclose(ekf.cvtr_jacobian(x_lo, dt), ekf.cvtr_jacobian(x_hi, dt), atol=1e-8)
+        assert np.allclose(tracking_spec.cvtr_step(x_lo, dt), tracking_spec.cvtr_step(x_hi, dt), atol=1e-9)
+        assert np.allclose(tracking_spec.cvtr_jacobian(x_lo, dt), tracking_spec.cvtr_jacobian(x_hi, dt), atol=1e-8)
 
 
 def test_omega_zero_is_straight_line_and_turn_is_a_circle():
     x = np.array([0.0, 0.0, np.pi / 2, 2.0, 0.0])
-    assert np.allclose(ekf.cvtr_step(x, 1.5), [0.0, 3.0, np.pi / 2, 2.0, 0.0], atol=1e-12)
+    assert np.allclose(tracking_spec.cvtr_step(x, 1.5), [0.0, 3.0, np.pi / 2, 2.0, 0.0], atol=1e-12)
     # a quarter circle of radius v / omega = 1 from (0, 0) heading +x, turning left
     x = np.array([0.0, 0.0, 0.0, 1.0, 1.0])
-    y = ekf.cvtr_step(x, np.pi / 2)
+    y = tracking_spec.cvtr_step(x, np.pi / 2)
     assert np.allclose(y[:3], [1.0, 1.0, np.pi / 2], atol=1e-12)
 
 
@@ -52,9 +52,9 @@ def test_batched_step_equals_single():
     X = np.column_stack([rng.normal(size=(8, 2)), rng.uniform(-3, 3, 8), rng.normal(size=8), rng.normal(size=8) * 0.5])
     X[0, 4] = 0.0
     dt = rng.uniform(0.01, 0.5, 8)
-    out = ekf.cvtr_step(X, dt)
+    out = tracking_spec.cvtr_step(X, dt)
     for k in range(8):
-        assert np.allclose(out[k], ekf.cvtr_step(X[k], dt[k]))
+        assert np.allclose(out[k], tracking_spec.cvtr_step(X[k], dt[k]))
 
 
 def test_wrap_angle_range():
@@ -70,12 +70,12 @@ def test_yaw_update_across_the_wrap():
     x = np.array([0.0, 0.0, np.radians(179.0), 1.0, 0.0])
     P = np.diag([0.1, 0.1, 0.05, 0.5, 0.5])
     z = np.array([0.0, 0.0, np.radians(-179.0)])
-    r = ekf.update(x, P, z, np.diag([0.01, 0.01, 0.05]))
+    r = tracking_spec.ekf_update(x, P, z, np.diag([0.01, 0.01, 0.05]))
     assert abs(r.innovation[2]) == pytest.approx(np.radians(2.0), abs=1e-9)
     assert abs(r.x[2]) > np.radians(178.0)  # stays near +-180, never pulled to 0
     assert -np.pi < r.x[2] <= np.pi
     # batched form agrees
-    x1, P1, nu, S, nis = ekf.update_batch(x[None], P[None], z[None], np.diag([0.01, 0.01, 0.05])[None])
+    x1, P1, nu, S, nis = tracking_spec.ekf_update_batch(x[None], P[None], z[None], np.diag([0.01, 0.01, 0.05])[None])
     assert np.allclose(x1[0], r.x) and np.allclose(P1[0], r.P)
 
 
@@ -83,8 +83,8 @@ def test_process_noise_is_additive_in_time():
     # two half steps of pure noise growth (v = 0, omega = 0: F = I) equal one full step
     x = np.array([0.0, 0.0, 0.3, 0.0, 0.0])
     n = ekf.ProcessNoise(0.5, 0.4, 0.1)
-    Q1 = ekf.process_noise(x, 0.2, n)
-    Q2 = 2 * ekf.process_noise(x, 0.1, n)
+    Q1 = tracking_spec.process_noise(x, 0.2, n)
+    Q2 = 2 * tracking_spec.process_noise(x, 0.1, n)
     assert np.allclose(np.diag(Q1)[[3, 4]], np.diag(Q2)[[3, 4]])
     assert np.all(np.linalg.eigvalsh(Q1) > -1e-15)
 
@@ -93,7 +93,7 @@ def test_flip_heading_preserves_motion():
     x = np.array([1.0, -2.0, 0.7, -1.1, 0.4])
     P = np.diag([0.1, 0.2, 0.3, 0.4, 0.5])
     x2, P2 = ekf.flip_heading(x, P)
-    assert np.allclose(ekf.cvtr_step(x, 0.8)[:2], ekf.cvtr_step(x2, 0.8)[:2])
+    assert np.allclose(tracking_spec.cvtr_step(x, 0.8)[:2], tracking_spec.cvtr_step(x2, 0.8)[:2])
     assert x2[3] == pytest.approx(1.1)
 
 
@@ -101,15 +101,15 @@ def test_imm_transition_matrix_and_probabilities():
     from scipy.linalg import expm
 
     R = np.array([[-0.3, 0.3], [1.0, -1.0]])
-    assert np.allclose(imm_spec.transition_matrix(R, 0.37), expm(R * 0.37))
+    assert np.allclose(tracking_spec.transition_matrix(R, 0.37), expm(R * 0.37))
     # a measurement far off the steady model's prediction shifts probability to the manoeuvre model
     noises = [ekf.ProcessNoise(0.05, 0.05, 0.01), ekf.ProcessNoise(2.0, 2.0, 0.3)]
     xs = np.array([[0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
     Ps = np.array([np.diag([0.01, 0.01, 0.01, 0.01, 0.01])] * 2)
     mu = np.array([0.9, 0.1])
-    xs, Ps, c = imm_spec.predict(xs, Ps, mu, 0.1, noises, R)
-    _, _, mu_far, _ = imm_spec.update(xs, Ps, c, np.array([0.1, 0.5, 0.0]), np.diag([0.01, 0.01, 0.05]))
-    _, _, mu_near, _ = imm_spec.update(xs, Ps, c, np.array([0.1, 0.0, 0.0]), np.diag([0.01, 0.01, 0.05]))
+    xs, Ps, c = tracking_spec.predict(xs, Ps, mu, 0.1, noises, R)
+    _, _, mu_far, _ = tracking_spec.update(xs, Ps, c, np.array([0.1, 0.5, 0.0]), np.diag([0.01, 0.01, 0.05]))
+    _, _, mu_near, _ = tracking_spec.update(xs, Ps, c, np.array([0.1, 0.0, 0.0]), np.diag([0.01, 0.01, 0.05]))
     assert mu_far[1] > c[1] > mu_near[1]
     assert mu_far[1] > 2 * mu_near[1]
 
@@ -119,7 +119,7 @@ def _fd_damped(x, dt, tau, h=1e-6):
     for i in range(5):
         e = np.zeros(5)
         e[i] = h
-        d = ekf.damped_step(x + e, dt, tau)[0] - ekf.damped_step(x - e, dt, tau)[0]
+        d = tracking_spec.damped_step(x + e, dt, tau)[0] - tracking_spec.damped_step(x - e, dt, tau)[0]
         d[2] = ekf.wrap_angle(d[2])
         J[:, i] = d / (2 * h)
     return J
@@ -130,19 +130,19 @@ def _fd_damped(x, dt, tau, h=1e-6):
 def test_damped_step_jacobian_and_limits(omega, dt):
     x = np.array([1.0, -0.5, 0.7, 1.3, omega])
     tau = 0.3
-    x1, F = ekf.damped_step(x, dt, tau)
+    x1, F = tracking_spec.damped_step(x, dt, tau)
     assert np.allclose(F, _fd_damped(x, dt, tau), atol=2e-6, rtol=1e-5)
     g = np.exp(-dt / tau)
     assert x1[3] == pytest.approx(1.3 * g) and x1[4] == pytest.approx(omega * g)
     # the same arc as CVTR, run for the arc length v tau (1 - g) instead of v dt
-    assert np.allclose(x1[:3], ekf.cvtr_step(x, tau * (1 - g))[:3])
+    assert np.allclose(x1[:3], tracking_spec.cvtr_step(x, tau * (1 - g))[:3])
     # total distance ever travelled is v tau: a stopping person does not run on
-    far = ekf.damped_step(np.array([0.0, 0.0, 0.0, 1.3, 0.0]), 50.0, tau)[0]
+    far = tracking_spec.damped_step(np.array([0.0, 0.0, 0.0, 1.3, 0.0]), 50.0, tau)[0]
     assert far[0] == pytest.approx(1.3 * tau) and abs(far[3]) < 1e-12
     # tau = inf is plain CVTR (also inside a batch mixing both kinds of rows)
     X = np.stack([x, x])
-    Xb, Fb = ekf.damped_step(X, dt, np.array([np.inf, tau]))
-    assert np.allclose(Xb[0], ekf.cvtr_step(x, dt)) and np.allclose(Fb[0], ekf.cvtr_jacobian(x, dt))
+    Xb, Fb = tracking_spec.damped_step(X, dt, np.array([np.inf, tau]))
+    assert np.allclose(Xb[0], tracking_spec.cvtr_step(x, dt)) and np.allclose(Fb[0], tracking_spec.cvtr_jacobian(x, dt))
     assert np.allclose(Xb[1], x1) and np.allclose(Fb[1], F)
 
 
@@ -151,7 +151,7 @@ def test_three_model_transition_matrix_matches_expm():
 
     R = np.array([[-0.35, 0.3, 0.05], [1.0, -1.05, 0.05], [0.5, 0.5, -1.0]])
     for T in (0.0, 0.01, 0.1, 0.37, 3.0, 40.0):
-        Pi = imm_spec.transition_matrix(R, T)
+        Pi = tracking_spec.transition_matrix(R, T)
         assert np.allclose(Pi, expm(R * T), atol=1e-12)
         assert np.allclose(Pi.sum(axis=1), 1.0)
 
@@ -177,7 +177,7 @@ def test_batched_imm_predict_and_update_equal_the_per_track_forms():
     Rz = np.broadcast_to(np.diag([0.05**2, 0.05**2, 0.15**2]), (K, 3, 3))
     xu, Pu, mu_u = imm.update_batch(xb, Pb, cb, z, Rz)
     for k in range(K):
-        x1, P1, c1 = imm_spec.predict(xs[k], Ps[k], mu[k], 0.1, noises, R)
+        x1, P1, c1 = tracking_spec.predict(xs[k], Ps[k], mu[k], 0.1, noises, R)
         assert np.allclose(xb[k], x1) and np.allclose(Pb[k], P1) and np.allclose(cb[k], c1)
-        x2, P2, mu2, _ = imm_spec.update(x1, P1, c1, z[k], Rz[k])
+        x2, P2, mu2, _ = tracking_spec.update(x1, P1, c1, z[k], Rz[k])
         assert np.allclose(xu[k], x2) and np.allclose(Pu[k], P2) and np.allclose(mu_u[k], mu2)

@@ -48,7 +48,7 @@ from tests.reference import (
     safety_kernel_spec,
     start_kernel_spec,
 )
-from tests.reference import tracking_kernel_spec as imm_spec
+from tests.reference import tracking_kernel_spec as tracking_spec
 from tests.safety_cases import safety_instance
 
 
@@ -514,7 +514,7 @@ def _check_transition(got, want, case):
 TRANSITION = Pair(
     "central_layer.tracking_kernel.transition_matrix",
     _transition_kernel,
-    lambda rates: np.array([imm_spec.transition_matrix(rates, dt) for dt in (0.0, 0.01, -0.1, 0.37, 3.0, 40.0)]),
+    lambda rates: np.array([tracking_spec.transition_matrix(rates, dt) for dt in (0.0, 0.01, -0.1, 0.37, 3.0, 40.0)]),
     _check_transition,
     (("people-3-models", lambda: _PEOPLE_RATES), ("robot-2-models", lambda: _ROBOT_RATES),
      ("no-switching", lambda: np.zeros((2, 2))), ("fast-switching", lambda: np.array([[-5.0, 5.0], [2.0, -2.0]]))),
@@ -535,7 +535,7 @@ def _check_wrap(got, want, case):
 WRAP = Pair(
     "central_layer.tracking_kernel.wrap_angle",
     lambda a: np.array([tracking_kernel.wrap_angle(float(v)) for v in a]),
-    imm_spec.wrap_angle,
+    tracking_spec.wrap_angle,
     _check_wrap,
     (("pi-multiples-and-random", _angles),),
 )
@@ -554,8 +554,8 @@ def _predict_kernel(case):
 
 def _predict_spec(case):
     xs, Ps, mu, dt, model_set = case
-    x1, P1, c1 = imm_spec.predict_batch(xs, Ps, mu, dt, *_MODEL_SETS[model_set])
-    return (x1, P1, c1, *imm_spec.combine_batch(x1, P1, c1))
+    x1, P1, c1 = tracking_spec.predict_batch(xs, Ps, mu, dt, *_MODEL_SETS[model_set])
+    return (x1, P1, c1, *tracking_spec.combine_batch(x1, P1, c1))
 
 
 def _check_predict(got, want, case):
@@ -607,7 +607,7 @@ def _update_case(model_set: str, seed: int):
     M = len(noises)
     rng = np.random.default_rng(10 + seed)
     xs0, Ps0, mu0 = _random_batch(rng, 12, M, 0.1)
-    xs, Ps, c = imm_spec.predict_batch(xs0, Ps0, mu0, 0.1, noises, rates)
+    xs, Ps, c = tracking_spec.predict_batch(xs0, Ps0, mu0, 0.1, noises, rates)
     no_yaw = rng.random(12) < 0.4
     no_yaw[5] = True
     z, zj, R = _measurements(rng, xs, no_yaw)
@@ -617,10 +617,10 @@ def _update_case(model_set: str, seed: int):
 def _update_spec(case):
     xs, Ps, c, zj, R = (case[k] for k in ("xs", "Ps", "c", "zj", "R"))
     K, M = c.shape
-    x1, P1, mu1 = imm_spec.update_batch(xs, Ps, c, zj, R)
-    nis = ekf.update_batch(xs.reshape(-1, 5), Ps.reshape(-1, 5, 5), zj.reshape(-1, 3),
+    x1, P1, mu1 = tracking_spec.update_batch(xs, Ps, c, zj, R)
+    nis = tracking_spec.ekf_update_batch(xs.reshape(-1, 5), Ps.reshape(-1, 5, 5), zj.reshape(-1, 3),
                            np.repeat(R, M, axis=0))[4].reshape(K, M)
-    return (x1, P1, mu1, *imm_spec.combine_batch(x1, P1, mu1), nis)
+    return (x1, P1, mu1, *tracking_spec.combine_batch(x1, P1, mu1), nis)
 
 
 def _check_update(got, want, case):
@@ -637,7 +637,7 @@ def _check_update(got, want, case):
     # position-only rows are (up to the 1e-8 information of R_yaw = 1e8) the m = 2 update of [x, y]
     for k in np.flatnonzero(no_yaw):
         for j in range(M):
-            r = ekf.update(xs[k, j], Ps[k, j], z[k, :2], R[k, :2, :2])
+            r = tracking_spec.ekf_update(xs[k, j], Ps[k, j], z[k, :2], R[k, :2, :2])
             assert np.allclose(x1[k, j], r.x, atol=1e-6) and np.allclose(P1[k, j], r.P, atol=1e-6)
     # the tracker's form (`imm_update_detections`): the same measurements gathered from a detection set
     rng, D = np.random.default_rng(99), 15
@@ -666,7 +666,7 @@ def _check_combine(got, want, case):
     _assert_close(got[1], want[1])
     xs, Ps, mu = case
     for k in range(xs.shape[0]):  # and the single-track form
-        x1, P1 = imm_spec.combine(xs[k], Ps[k], mu[k])
+        x1, P1 = tracking_spec.combine(xs[k], Ps[k], mu[k])
         _assert_states_close(got[0][k], x1)
         _assert_close(got[1][k], P1)
 
@@ -674,7 +674,7 @@ def _check_combine(got, want, case):
 COMBINE = Pair(
     "central_layer.tracking_kernel.imm_combine",
     lambda c: imm.combine_batch(*c),
-    lambda c: imm_spec.combine_batch(*c),
+    lambda c: tracking_spec.combine_batch(*c),
     _check_combine,
     (("2-models", functools.partial(_COMBINE, 0)), ("3-models", functools.partial(_COMBINE, 1))),
 )
@@ -708,7 +708,7 @@ def _yaw_gate_kernel(case):
 def _check_yaw_gate(got, want, case):
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
-    assert (imm_spec.YAW_NONE, imm_spec.YAW_WITHIN, imm_spec.YAW_BEYOND) == (
+    assert (tracking_spec.YAW_NONE, tracking_spec.YAW_WITHIN, tracking_spec.YAW_BEYOND) == (
         tracking_kernel.YAW_NONE, tracking_kernel.YAW_WITHIN, tracking_kernel.YAW_BEYOND)
     assert got[1][0] == tracking_kernel.YAW_BEYOND
 
@@ -716,7 +716,7 @@ def _check_yaw_gate(got, want, case):
 YAW_GATE = Pair(
     "central_layer.tracking_kernel.yaw_gate",
     _yaw_gate_kernel,
-    lambda c: imm_spec.yaw_gate(*c),
+    lambda c: tracking_spec.yaw_gate(*c),
     _check_yaw_gate,
     (("8-pairs-zero-variance", functools.partial(_yaw_gate_case, 3, 8)),
      ("30-pairs", functools.partial(_yaw_gate_case, 4, 30))),
