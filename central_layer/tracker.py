@@ -6,7 +6,7 @@ whose corrected capture stamps lie within `fusion_window_s`):
     cross-node association + multi-view fusion (fusion.fuse_frames)
     -> predict every track to the group's capture time (people: IMM of three
        EKFs, steady CVTR, manoeuvre CVTR and stopping (speed and turn rate
-       decaying, `ekf.damped_step`); robot: steady and manoeuvre; `imm.py` /
+       decaying, the damped model of `ekf.py`); robot: steady and manoeuvre; `imm.py` /
        `ekf.py`, run as compiled kernels on all tracks of a class at once,
        `tracking_kernel.py`)
     -> gated Hungarian assignment tracks <-> measurements (per class: people, robot)
@@ -17,13 +17,14 @@ whose corrected capture stamps lie within `fusion_window_s`):
        occlusions keep their identity; tracks older than `output_coast_s`
        are kept for re-association but not published).
 
-Delay compensation: each frame is applied at its own capture time, corrected
-for its node's clock offset (`clock.ClockOffsets`). Frames arrive in any
-order: the tracker keeps the frames and a snapshot of the track set before
-each processed group for `history_s`; a frame older than data already used
-rolls the track set back to the snapshot before the first affected group and
-re-filters every later group in capture order, so the result equals the one
-of in-order arrival. Outputs are extrapolated to the query time
+Delay compensation (the whole method: `delay_compensation`): each frame is
+applied at its own capture time, corrected for its node's clock offset
+(`clock.ClockOffsets`). Frames arrive in any order: the tracker keeps the
+frames and a snapshot of the track set before each processed group for
+`history_s` (`delay_compensation.CaptureHistory`); a frame older than data
+already used rolls the track set back to the snapshot before the first
+affected group and re-filters every later group in capture order, so the
+result equals the one of in-order arrival. Outputs are extrapolated to the query time
 (`tracks_at(t)`) by the IMM prediction: the model-probability-weighted mix of
 the CVTR and the stopping extrapolations, so a person the data show slowing
 down is not carried on at walking speed through the delay and publish horizon.
@@ -33,10 +34,8 @@ Time is an argument (float seconds, CL clock) everywhere; nothing here reads a c
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, field, replace
-from operator import attrgetter
 from typing import Callable
 
 import numpy as np
@@ -46,17 +45,16 @@ from central_layer import tracking_kernel as _tk
 from central_layer.tracking_kernel import wrap_angle as _wrap
 from central_layer.association import associate_tracks, mahalanobis_cost
 from central_layer.clock import ClockOffsets
+from central_layer.delay_compensation import CaptureHistory, Entry
 from central_layer.frames import PERSON, ROBOT, Detections, NodeFrame
 from central_layer.fusion import FusionParams, fuse_frames
 from schemas.config.tracking import TrackerConfig
 
 
-# Longest span of two detections of one node interpolated for clock offsets (s).
-_PAIR_GAP_S = 0.25
 # Yaw variance that makes a [x, y, yaw] update a position-only one (rad^2).
 _NO_YAW_VAR = 1.0e8
 # People's third IMM model, "stopping": speed and turn rate decay with this time
-# constant (s; ekf.damped_step), process noise of the steady model. A stop of a
+# constant (s; the damped model of ekf.py), process noise of the steady model. A stop of a
 # 1.2 m/s walker at 1.5 m/s^2 takes 0.8 s; the model predicts most of the
 # remaining distance, v tau, within a few tau.
 STOP_TAU_S = 0.2
@@ -64,6 +62,20 @@ STOP_TAU_S = 0.2
 # and out of it (split evenly: restart steadily / as a manoeuvre). Measured on
 # `bench delay`: larger rates into it drag steady walkers' extrapolations back.
 STOP_RATES_HZ = (0.05, 1.0)
+# Slack of the output's age comparisons (s): absorbs float rounding of stamp differences only.
+_TIME_EPS_S = 1e-9
+# Yaw gate rejections in a row after which the track's heading, not the detections, is taken to be wrong.
+_YAW_REJECTS_TO_REVISE = 4
+# A rejected yaw innovation within this of pi is a front/back flip (rad).
+_FLIP_TOL_RAD = np.pi / 4
+# Heading variance a wrong heading is opened to when it is not a flip (rad^2): (90 deg)^2.
+_OPENED_YAW_VAR = (np.pi / 2) ** 2
+# Heading variance of a track born without a usable yaw (rad^2): any heading.
+_UNKNOWN_YAW_VAR = np.pi**2
+# A track moving backwards faster than this (m/s) and by more than this many sds of its speed
+# has its heading reversed (canonical heading: people walk forwards).
+_BACKWARD_MIN_SPEED_MPS = 0.2
+_BACKWARD_SIGMAS = 2.0
 
 
 def _scatter(trs: list, xs: np.ndarray, Ps: np.ndarray, mu: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:
@@ -217,24 +229,6 @@ def fusion_params(cfg: TrackerConfig, mle=None, **overrides) -> FusionParams:
     return FusionParams.from_mle(mle, **base) if mle is not None else FusionParams(**base)
 
 
-class _Entry:
-    """A frame kept in the history at corrected stamp t, keyed by (corrected stamp, node, raw stamp).
-
-    The key is built once here: bisection, re-filtering and pruning compare it many times per step.
-    """
-
-    __slots__ = ("t", "frame", "key")
-
-    def __init__(self, t: float, frame: NodeFrame) -> None:
-        self.t = t
-        self.frame = frame
-        self.key: tuple[float, str, float] = (t, frame.node_id, frame.stamp)
-
-
-_entry_key = attrgetter("key")
-_entry_t = attrgetter("t")
-
-
 @dataclass
 class _State:
     """Everything re-filtering restores: the tracks, the filter time and the id counter."""
@@ -245,6 +239,44 @@ class _State:
 
     def copy(self) -> "_State":
         return _State([tr.copy() for tr in self.tracks], self.t, self.next_id)
+
+
+def process_noises(cfg: TrackerConfig) -> dict[int, list[ekf.ProcessNoise]]:
+    """The IMM models' process noises per class. People: steady CVTR, manoeuvre CVTR, stopping
+    (the steady noise, speed and turn rate decaying with STOP_TAU_S); robot: steady and
+    manoeuvre (the steady sigmas times `robot_maneuver_factor`)."""
+    f = cfg.robot_maneuver_factor
+    steady = ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma)
+    return {
+        PERSON: [
+            steady,
+            ekf.ProcessNoise(cfg.maneuver_accel_sigma, cfg.maneuver_yaw_accel_sigma, cfg.maneuver_lateral_sigma),
+            replace(steady, speed_tau_s=STOP_TAU_S),
+        ],
+        ROBOT: [
+            ekf.ProcessNoise(cfg.robot_accel_sigma, cfg.robot_yaw_accel_sigma, cfg.robot_lateral_sigma),
+            ekf.ProcessNoise(
+                cfg.robot_accel_sigma * f, cfg.robot_yaw_accel_sigma * f, cfg.robot_lateral_sigma * f
+            ),
+        ],
+    }
+
+
+def switching_rates(cfg: TrackerConfig) -> dict[int, np.ndarray]:
+    """IMM switching rate matrices Lam (1/s, rows sum to 0) per class. People, models [steady, manoeuvre, stopping]:
+
+        [[-a - s_in, a,        s_in ],
+         [ b,       -b - s_in, s_in ],
+         [ s_out/2,  s_out/2, -s_out]]
+
+    a = maneuver_rate_hz, b = steady_rate_hz, (s_in, s_out) = STOP_RATES_HZ; robot: the 2x2 block of a, b.
+    """
+    a, b = cfg.maneuver_rate_hz, cfg.steady_rate_hz
+    s_in, s_out = STOP_RATES_HZ
+    return {
+        PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
+        ROBOT: np.array([[-a, a], [b, -b]]),
+    }
 
 
 class Tracker:
@@ -268,51 +300,16 @@ class Tracker:
         self.cfg = cfg
         self.fusion = fusion or fusion_params(cfg)
         self.solver = solver
-        self.clock = clock or ClockOffsets(
-            cfg.clock_offsets_s,
-            estimate=cfg.estimate_clock_offsets,
-            update_period_s=cfg.clock_update_period_s,
-            min_speed=cfg.clock_min_speed,
-            gain=cfg.clock_gain,
-            max_offset_s=cfg.clock_max_offset_s,
-        )
-        f = cfg.robot_maneuver_factor
-        steady = ekf.ProcessNoise(cfg.accel_sigma, cfg.yaw_accel_sigma, cfg.lateral_sigma)
-        self._noise = {
-            PERSON: [
-                steady,
-                ekf.ProcessNoise(cfg.maneuver_accel_sigma, cfg.maneuver_yaw_accel_sigma, cfg.maneuver_lateral_sigma),
-                replace(steady, speed_tau_s=STOP_TAU_S),
-            ],
-            ROBOT: [
-                ekf.ProcessNoise(cfg.robot_accel_sigma, cfg.robot_yaw_accel_sigma, cfg.robot_lateral_sigma),
-                ekf.ProcessNoise(
-                    cfg.robot_accel_sigma * f, cfg.robot_yaw_accel_sigma * f, cfg.robot_lateral_sigma * f
-                ),
-            ],
-        }
-        # IMM switching rate matrices Lam (1/s, rows sum to 0). People, models [steady, manoeuvre, stopping]:
-        #   [[-a - s_in, a,        s_in ],
-        #    [ b,       -b - s_in, s_in ],
-        #    [ s_out/2,  s_out/2, -s_out]]
-        # a = maneuver_rate_hz, b = steady_rate_hz, (s_in, s_out) = STOP_RATES_HZ; robot: the 2x2 block of a, b.
-        a, b = cfg.maneuver_rate_hz, cfg.steady_rate_hz
-        s_in, s_out = STOP_RATES_HZ
-        self._rates = {
-            PERSON: np.array([[-a - s_in, a, s_in], [b, -b - s_in, s_in], [s_out / 2, s_out / 2, -s_out]]),
-            ROBOT: np.array([[-a, a], [b, -b]]),
-        }
+        self.clock = clock or ClockOffsets.from_config(cfg)
+        self._noise = process_noises(cfg)
+        self._rates = switching_rates(cfg)
         # the same model sets in the compiled kernels' form (imm.ModelSet)
         self._models = {c: imm.ModelSet.of(self._noise[c], self._rates[c]) for c in (PERSON, ROBOT)}
         self._pending: list[NodeFrame] = []
-        self._entries: list[_Entry] = []  # sorted by key
-        self._groups: list[tuple[float, float, tuple]] = []  # processed: (t_first, t_last, keys)
-        self._snapshots: list[_State] = []  # state before each processed group
+        # frames at their corrected capture stamps, snapshots for re-filtering (delay_compensation)
+        self._history = CaptureHistory(cfg.fusion_window_s, cfg.history_s, cfg.max_latency_s)
         self._state = _State()
-        self._fused: dict[tuple, Detections] = {}
-        self._pruned_until = -np.inf  # data before this can no longer be re-filtered
-        self._observed: set[tuple] = set()  # groups whose clock evidence was taken
-        self._fresh_group = True
+        self._fresh_group = True  # the group being processed gives clock evidence (first time processed)
         self.counters: dict[str, int] = {
             "frames": 0,
             "too_late": 0,
@@ -331,26 +328,22 @@ class Tracker:
     def step(self, t_now: float) -> None:
         """Process every queued frame (re-filtering as needed) and prune history older than `t_now - history_s`."""
         self.clock.maybe_update(t_now)
+        history = self._history
         new = []
-        horizon = t_now - min(self.cfg.history_s, self.cfg.max_latency_s)
-        oldest_kept = self._pruned_until
         for f in self._pending:
             t = self.clock.correct(f.node_id, f.stamp)
-            if t < horizon or t < oldest_kept - 1e-9 or (t_now - t) > self.cfg.max_latency_s:
+            if history.late(t, t_now):
                 self.counters["too_late"] += 1
                 continue
-            e = _Entry(t, f)
-            key = e.key
-            i = bisect.bisect_left(self._entries, key, key=_entry_key)
-            if i < len(self._entries) and self._entries[i].key == key:
+            e = history.insert(t, f)
+            if e is None:
                 continue  # duplicate
-            self._entries.insert(i, e)
             new.append(e)
             self.counters["frames"] += 1
         self._pending.clear()
         if new:
             self._refilter_from(min(e.t for e in new))
-        self._prune(horizon)
+        history.prune(history.horizon(t_now))
 
     # --------------------------------------------------------------- output
     def tracks_at(self, t: float, *, confirmed_only: bool = False) -> TrackSet:
@@ -363,8 +356,8 @@ class Tracker:
             tr
             for tr in st.tracks
             if (tr.confirmed or not confirmed_only)
-            and t - tr.last_update <= self._timeout(tr) + 1e-9
-            and newest - tr.last_update <= self.cfg.output_coast_s + 1e-9
+            and t - tr.last_update <= self._timeout(tr) + _TIME_EPS_S
+            and newest - tr.last_update <= self.cfg.output_coast_s + _TIME_EPS_S
         ]
         if not trs or st.t is None:
             return TrackSet.empty(t)
@@ -400,83 +393,24 @@ class Tracker:
         return self.cfg.coast_timeout_s if tr.confirmed else self.cfg.tentative_timeout_s
 
     def _refilter_from(self, t_new: float) -> None:
-        w = self.cfg.fusion_window_s
-        # first processed group that the new data could change (join it, or come before it)
-        g = len(self._groups)
-        t_join = t_new - w - 1e-12
-        for i, (t0, t1, _) in enumerate(self._groups):
-            if t1 >= t_join:
-                g = i
-                break
-        if g < len(self._groups):
+        """Apply the data from corrected stamp `t_new` on: roll back to the snapshot before the first
+        group it changes, if any, and (re-)process every group from there in capture order."""
+        restored, groups = self._history.rewind(t_new)
+        if restored is not None:
             self.counters["refilters"] += 1
-            self._state = self._snapshots[g]
-            t_start = min(self._groups[g][0], t_new)
-            del self._groups[g:]
-            del self._snapshots[g:]
-        else:
-            t_start = t_new
-        t_min = t_start - 1e-12
-        todo = [e for e in self._entries if e.t >= t_min]
-        if g == len(self._groups) and self._groups:
-            # nothing rolled back: only frames after the last processed group are new (of the
-            # processed groups, only those reaching t_min can hold a frame of todo)
-            last_keys = {k for grp in self._groups if grp[1] >= t_min for k in grp[2]}
-            todo = [e for e in todo if e.key not in last_keys]
-        for group in self._form_groups(todo):
-            self._snapshots.append(self._state.copy())
-            keys = tuple(e.key for e in group)
-            self._groups.append((group[0].t, group[-1].t, keys))
+            self._state = restored
+        for group in groups:
             # clock evidence only from groups not seen before (a re-filter must not count it twice)
-            self._fresh_group = keys not in self._observed
-            self._observed.add(keys)
+            keys, self._fresh_group = self._history.begin(group, self._state)
             self._process(group, keys)
 
-    def _form_groups(self, entries: list[_Entry]) -> list[list[_Entry]]:
-        """Greedy grouping in time order: one frame per node, all within fusion_window_s of the first."""
-        groups: list[list[_Entry]] = []
-        cur: list[_Entry] = []
-        nodes: set[str] = set()  # the nodes of cur
-        for e in entries:
-            node = e.frame.node_id
-            if cur and (e.t - cur[0].t > self.cfg.fusion_window_s or node in nodes):
-                groups.append(cur)
-                cur, nodes = [], set()
-            cur.append(e)
-            nodes.add(node)
-        if cur:
-            groups.append(cur)
-        return groups
+    def _fuse(self, frames: list[NodeFrame], stamps: list[float]) -> Detections:
+        return fuse_frames(frames, stamps, self.fusion, self.solver)
 
-    def _prune(self, horizon: float) -> None:
-        n = 0
-        while n < len(self._groups) and self._groups[n][1] < horizon:
-            n += 1
-        if n:
-            self._pruned_until = max(self._pruned_until, self._groups[n - 1][1] + self.cfg.fusion_window_s)
-            dropped = set(k for grp in self._groups[:n] for k in grp[2])
-            # entries, and the entry keys of every group key, are in key order (by time): only
-            # those up to the newest dropped time t_drop can be dropped ones
-            t_drop = max(grp[1] for grp in self._groups[:n])
-            del self._groups[:n]
-            del self._snapshots[:n]
-            i = bisect.bisect_right(self._entries, t_drop, key=_entry_t)
-            self._entries = [e for e in self._entries[:i] if e.key not in dropped] + self._entries[i:]
-            for k in [k for k in self._fused if k[0][0] <= t_drop and not dropped.isdisjoint(k)]:
-                del self._fused[k]
-            self._observed -= {k for k in self._observed if k[0][0] <= t_drop and not dropped.isdisjoint(k)}
-
-    def _detections(self, group: list[_Entry], keys: tuple) -> Detections:
-        d = self._fused.get(keys)
-        if d is None:
-            d = fuse_frames([e.frame for e in group], [e.t for e in group], self.fusion, self.solver)
-            self._fused[keys] = d
-        return d
-
-    def _process(self, group: list[_Entry], keys: tuple) -> None:
+    def _process(self, group: list[Entry], keys: tuple) -> None:
         """One group: predict to its time, associate, update, birth, delete."""
         self.counters["groups"] += 1
-        det = self._detections(group, keys)
+        det = self._history.fused_detections(group, keys, self._fuse)
         st = self._state
         t = det.stamp
         cfg = self.cfg
@@ -494,10 +428,17 @@ class Tracker:
             matched_det[cols] = True
         if pairs:
             self._update_all(pairs, yaw_gates, det, t)
-        # births: an unmatched detection inside the gate of an existing track of its class is a
-        # second detection of that object (e.g. a node's split or duplicate person), not a new one
-        # (a detection is in at most one pair: none is unmatched when every one is)
-        unmatched = np.flatnonzero(~matched_det).tolist() if len(pairs) < det.n else []
+        self._births(det, matched_det, len(pairs), t)
+        self._delete_lost(t)
+
+    def _births(self, det: Detections, matched_det: np.ndarray, n_pairs: int, t: float) -> None:
+        """A tentative track for every detection no track matched (matched_det (N,), n_pairs pairs)
+        that scores at least birth_min_score and lies outside the gate of every existing track of its
+        class: one inside is a second detection of that object (e.g. a node's split or duplicate
+        person), not a new one."""
+        st, cfg = self._state, self.cfg
+        # a detection is in at most one pair: none is unmatched when every one is
+        unmatched = np.flatnonzero(~matched_det).tolist() if n_pairs < det.n else []
         taken = [tr for tr in st.tracks if tr.hits > 1] if unmatched else []
         for j in unmatched:
             if det.score[j] < cfg.birth_min_score:
@@ -515,16 +456,19 @@ class Tracker:
             st.tracks.append(self._birth(det, j, t, st.next_id))
             st.next_id += 1
             self.counters["births"] += 1
-        # deletions
+
+    def _delete_lost(self, t: float) -> None:
+        """Delete the tracks not updated within their timeout at `t`, whose position sd exceeds
+        max_pos_sigma_m, or whose state is not finite."""
         keep = []
-        for tr in st.tracks:
+        for tr in self._state.tracks:
             stale = t - tr.last_update > self._timeout(tr)
-            lost = _sqrt(max(tr.P.item(0, 0), tr.P.item(1, 1))) > cfg.max_pos_sigma_m
+            lost = _sqrt(max(tr.P.item(0, 0), tr.P.item(1, 1))) > self.cfg.max_pos_sigma_m
             if stale or lost or not all(map(math.isfinite, tr.x.tolist())):
                 self.counters["deletions"] += 1
                 continue
             keep.append(tr)
-        st.tracks = keep
+        self._state.tracks = keep
 
     def _birth(self, det: Detections, j: int, t: float, tid: int) -> Track:
         cfg = self.cfg
@@ -532,7 +476,7 @@ class Tracker:
         x = np.array([det.position[j, 0], det.position[j, 1], det.yaw[j] if yaw_ok else 0.0, 0.0, 0.0])
         P = np.zeros((5, 5))
         P[:2, :2] = det.position_cov[j]
-        P[2, 2] = det.yaw_var[j] if yaw_ok else np.pi**2
+        P[2, 2] = det.yaw_var[j] if yaw_ok else _UNKNOWN_YAW_VAR
         P[3, 3] = cfg.init_speed_sigma**2
         P[4, 4] = cfg.init_omega_sigma**2
         M = len(self._noise[int(det.cls[j])])
@@ -573,13 +517,13 @@ class Tracker:
             tr.yaw_rejects = 0
             return True
         tr.yaw_rejects += 1
-        if tr.yaw_rejects < 4:
+        if tr.yaw_rejects < _YAW_REJECTS_TO_REVISE:
             return False
-        if abs(_wrap(nu_yaw - np.pi)) < np.pi / 4:
+        if abs(_wrap(nu_yaw - np.pi)) < _FLIP_TOL_RAD:
             self._flip(tr)
         else:
             Ps = tr.Ps.copy()
-            Ps[:, 2, 2] = np.maximum(Ps[:, 2, 2], (np.pi / 2) ** 2)
+            Ps[:, 2, 2] = np.maximum(Ps[:, 2, 2], _OPENED_YAW_VAR)
             tr.set_models(tr.xs, Ps, tr.mu)
         tr.yaw_rejects = 0
         return True
@@ -589,40 +533,12 @@ class Tracker:
         """EKF/IMM update of every matched (track, detection) pair, batched; yaw_gates: per pair, the
         yaw gate's outcome and innovation at the predicted state (`_yaw_gates`)."""
         cfg = self.cfg
-        # clock evidence (clock.py): a node's detection against another node's two
-        # detections of the same track that bracket it in time, interpolated
-        evidence = self.clock.estimate and self._fresh_group
-        # the tracks' detection history (`Track.recent`) feeds only this evidence: not kept without
-        # clock estimation (`ClockOffsets.estimate`, fixed for a tracker's life)
+        # clock evidence (clock.py): a node's detection against another node's two detections of the
+        # same track that bracket it in time, interpolated; the tracks' detection history
+        # (`Track.recent`) feeds only this evidence: not kept without clock estimation
+        # (`ClockOffsets.estimate`, fixed for a tracker's life)
         if self.clock.estimate:
-            n_members = len(det.members)
-            for tr, j in pairs:
-                if n_members <= j:
-                    continue
-                yaw, v = tr.x.item(2), tr.x.item(3)
-                u = (v * math.cos(yaw), v * math.sin(yaw))  # the track's velocity (vx, vy)
-                recent = tr.recent
-                take = tr.confirmed and evidence
-                for m in det.members[j]:
-                    node, stamp = m.node_id, m.stamp
-                    hist = recent.get(node, ())  # a tuple of <= 3 detections
-                    if take and hist:
-                        # the velocity the track had before the earliest of these detections:
-                        # independent of their noise (a velocity that already saw them is correlated with it)
-                        t1, p1, C1, u1 = hist[-1]
-                        span = m.stamp - t1
-                        if 0.0 < span <= _PAIR_GAP_S:
-                            for other, ohist in tr.recent.items():
-                                if other == m.node_id:
-                                    continue
-                                for ti, pi, Ci, _ in ohist:
-                                    if t1 < ti < m.stamp:
-                                        w = (ti - t1) / span
-                                        pj = (1.0 - w) * p1 + w * m.position
-                                        Cj = (1.0 - w) ** 2 * C1 + w**2 * m.cov
-                                        self.clock.observe_pair(other, m.node_id, u1, pi - pj, Ci + Cj)
-                    if not hist or hist[-1][0] <= stamp:
-                        recent[node] = (hist + ((stamp, m.position, m.cov, u),))[-3:]
+            self.clock.observe_tracks(pairs, det.members, self._fresh_group)
         # what the yaw gate of every pair means first (`_yaw_usable`: it may flip a track's heading
         # or open its yaw variance; each pair touches only its own track)
         yaw_ok = [self._yaw_usable(tr, gate, nu) for (tr, _), (gate, nu) in zip(pairs, yaw_gates)]
@@ -644,7 +560,7 @@ class Tracker:
         for tr in trs:
             # canonical heading: a track clearly moving backwards has its yaw reversed
             v = tr.x.item(3)
-            if v < -0.2 and v < -2.0 * _sqrt(tr.P.item(3, 3)):
+            if v < -_BACKWARD_MIN_SPEED_MPS and v < -_BACKWARD_SIGMAS * _sqrt(tr.P.item(3, 3)):
                 self._flip(tr)
             tr.hits += 1
             tr.last_update = max(tr.last_update, t)
