@@ -36,7 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.geometry import footprint_border_points, to_world
+from edge_node.camera import CameraGeometry
+from schemas.geometry import footprint_border_points, hallway_rects, to_world
 
 _MIN_STEP_M = 1e-6
 
@@ -63,9 +64,7 @@ class CoverageMap:
 
     @classmethod
     def build(cls, nodes, hallway, cfg) -> "CoverageMap":
-        from edge_node.camera import CameraGeometry
-
-        rects = np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in hallway.segments], float)  # (S, 4)
+        rects = hallway_rects(hallway)  # (S, 4)
         h = float(cfg.cell_m)
         x0, y0 = rects[:, 0].min(), rects[:, 2].min()
         nx = int(np.ceil((rects[:, 1].max() - x0) / h))

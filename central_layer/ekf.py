@@ -35,17 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from schemas.geometry import wrap_angle  # the one wrap to (-pi, pi]; `ekf.wrap_angle` for the models' users
+
 STATE_DIM = 5
 IX, IY, IYAW, IV, IW = 0, 1, 2, 3, 4
 # |omega T| below this uses the series form of A, B (error ~ (omega T)^3 T).
 _SMALL_TURN = 1e-3
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
-    a = np.asarray(a, dtype=float)
-    w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi  # [-pi, pi)
-    return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,8 @@ import math
 import numpy as np
 from numba import njit
 
+from central_layer.tracking_kernel import wrap_angle  # the one wrap (schemas.geometry), compiled
+
 _F8_1 = "float64[::1]"
 _F8_2 = "float64[:, ::1]"
 _F8_3 = "float64[:, :, ::1]"
@@ -408,13 +410,12 @@ def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_f
 def cluster_yaws(yaw, wsum, yaw_var_max, yaw_var, yaw_valid):  # pragma: no cover - compiled
     """The precision-weighted circular mean of each cluster's yaws from its sums (`cluster_table`):
     yaw (N,) = atan2(ws, wc) on entry (numpy's arctan2, computed by the caller), wrapped in place
-    to (-pi, pi] as `ekf.wrap_angle` does it (w = mod(a + pi, 2 pi) - pi, then -pi -> pi); from
+    to (-pi, pi] in place (`schemas.geometry.wrap_angle`); from
     wsum (N,): yaw_var (N,) = 1 / wsum where finite and > 0, else 1, and yaw_valid (N,) =
     1 / wsum finite and <= yaw_var_max.
     """
     for c in range(yaw.shape[0]):
-        w = (yaw[c] + math.pi) % (2.0 * math.pi) - math.pi  # mod with the sign of the divisor, as np.mod
-        yaw[c] = w + 2.0 * math.pi if w <= -math.pi else w
+        yaw[c] = wrap_angle(yaw[c])
         v = 1.0 / wsum[c]
         yaw_valid[c] = math.isfinite(v) and v <= yaw_var_max
         yaw_var[c] = v if math.isfinite(v) and v > 0 else 1.0

@@ -36,6 +36,7 @@ from central_layer.frames import NodeFrame
 from schemas.geometry import HallwayGeometry
 from central_layer.plausibility import DetectionScreen, RobotStateScreen
 from central_layer.tracker import Tracker, TrackSet, fusion_params
+from schemas.bus import RateLimitedLog
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
@@ -79,8 +80,6 @@ class PerceptionLoop:
         self.screen = DetectionScreen(self.nodes, hallway, site.plausibility, site.tracker)
         self.robot_screen = RobotStateScreen(hallway, site.plausibility, site.tracker, site.robot.v_max)
         self.rejected: collections.Counter[str] = collections.Counter()  # "detections/<reason>", "robot_state/<reason>"
-        from schemas.bus import RateLimitedLog
-
         self._reject_log = RateLimitedLog("central plausibility", site.plausibility.log_every_s)
 
     def _reject(self, what: str, reason: str, detail: str) -> None:

@@ -31,33 +31,20 @@ import math
 import numpy as np
 from numba import njit
 
+from schemas import geometry
+
 _F8_1 = "float64[::1]"
 _F8_2 = "float64[:, ::1]"
 _F8_3 = "float64[:, :, ::1]"
 _F8_4 = "float64[:, :, :, ::1]"
-
-_TWO_PI = 2.0 * math.pi
-
 
 # ----------------------------------------------------------------------------------------------
 # Scalar and small-matrix helpers
 # ----------------------------------------------------------------------------------------------
 
 
-@njit("float64(float64)", cache=True)
-def wrap_angle(a):  # pragma: no cover - compiled
-    """Wrap an angle to (-pi, pi] (`ekf.wrap_angle`).
-
-    w = ((a + pi) mod 2 pi) - pi in [-pi, pi) (mod with the sign of the divisor, as np.mod),
-    then -pi -> pi. An angle already in (-pi, pi] is returned as it is (the formula gives it back
-    up to the rounding of the +-pi; this skips the costly fmod for nearly every call).
-    """
-    if -math.pi < a <= math.pi:
-        return a
-    w = (a + math.pi) % _TWO_PI - math.pi
-    if w <= -math.pi:
-        w += _TWO_PI
-    return w
+# The one wrap to (-pi, pi] (`schemas.geometry.wrap_angle`, written for numba), compiled here.
+wrap_angle = njit("float64(float64)", cache=True)(geometry.wrap_angle)
 
 
 @njit(cache=True)

@@ -44,6 +44,7 @@ from mcap.writer import CompressionType, Writer
 from schemas.codec import peek_header
 from schemas.errors import DecodeError
 from schemas.messages import MESSAGE_TYPES, Message
+from schemas.config import load_site
 
 log = logging.getLogger(__name__)
 PROFILE = "sapcope"
@@ -196,7 +197,6 @@ def load_recorded_site(path: str | Path, extra_overrides: Iterable[str] = ()):
     ``extra_overrides``), or None."""
     import tempfile
 
-    from schemas.config import load_site
 
     meta = read_site_metadata(path)
     if not meta or not meta.get("toml"):

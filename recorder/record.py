@@ -33,6 +33,10 @@ from pathlib import Path
 from schemas import keys
 from schemas.codec import decode
 from schemas.errors import DecodeError
+from recorder.visual import VisualChannels
+from schemas.bus import Bus, HealthReporter
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import add_site_arguments, site_from_args
 
 log = logging.getLogger("sapcope.record")
 VISUAL_SCHEMAS = ("sapcope.Tracks", "sapcope.RobotState", "sapcope.PlanCommand", "sapcope.WorldTruth",
@@ -116,8 +120,6 @@ class Recorder:
                                 site_name=site.site, site_overrides=site_overrides)
         self.viz = None
         if viz:
-            from recorder.visual import VisualChannels
-
             self.viz = VisualChannels(site)
         self._viz_channels: dict[str, int] = {}
         self.viz_errors = 0
@@ -161,8 +163,6 @@ class Recorder:
                 "bytes": self.writer.bytes, "viz_errors": self.viz_errors}
 
     def run(self, *, stop: threading.Event, duration_s: float | None = None) -> int:
-        from schemas.bus import Bus, HealthReporter
-
         t_end = None if duration_s is None else time.monotonic() + duration_s
         with Bus(self.site.zenoh, site=self.site.site, process="recorder", source=self.source, stop=stop) as bus:
             subs = [bus.session.declare_subscriber(k, self._on_sample) for k in self.key_exprs]
@@ -187,8 +187,6 @@ class Recorder:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from schemas.shell.site_args import add_site_arguments
-
     p = argparse.ArgumentParser(prog="sapcope record", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_site_arguments(p)
@@ -210,9 +208,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import site_from_args
-
     args = build_parser().parse_args(argv)
     site = site_from_args(args)
     if args.nice:

@@ -7,7 +7,6 @@ Message i (receive time L_i in the recording, L_0 the first) is published at
 
 and, unless ``--keep-stamps``, every stamp in it is rebased by the same
 amount, so receivers see live-looking data whose ages are those recorded:
-
     s' = s + (T_i - L_i)                     for s in header.capture_ns, header.send_ns
                                              and every other *_ns field or int array (0 stays 0)
 
@@ -38,6 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from schemas.codec import encode_map, peek_header
+from recorder.record import key_expressions
+from schemas.bus import Bus
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import site_from_args
 
 log = logging.getLogger("sapcope.replay")
 
@@ -68,7 +71,6 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
     """Publish the recording (see module docstring); returns counters. Opens
     its own Bus (process "replay") unless ``bus`` is given."""
     from recorder.mcap_io import MESSAGE_BY_SCHEMA, iter_records
-    from schemas.bus import Bus
 
     if speed < 0:
         raise ValueError(f"--speed must be >= 0, got {speed}")
@@ -127,10 +129,6 @@ def replay(path: str | Path, site, *, speed: float = 1.0, key_exprs: list[str] |
 
 
 def main(argv: list[str] | None = None) -> int:
-    from recorder.record import key_expressions
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import site_from_args
-
     p = argparse.ArgumentParser(prog="sapcope replay", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("recording", metavar="RUN.mcap")

@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from central_layer.planning.ps_field import PersonalSpaceField
 
 FRUSTUM_RANGE_M = 8.0
 PERSON_HEIGHT_M = 1.7
@@ -206,7 +207,6 @@ def hallway_bounds(site, margin: float = 0.5) -> tuple[float, float, float, floa
 
 def field_grid(site, humans: np.ndarray, cell: float = FIELD_CELL_M) -> FieldGrid:
     """max over humans ``(H, 3)`` of Omega (eq. 14) on the hallway's bounding box."""
-    from central_layer.planning.ps_field import PersonalSpaceField
 
     x0, x1, y0, y1 = hallway_bounds(site)
     cols, rows = int(math.ceil((x1 - x0) / cell)), int(math.ceil((y1 - y0) / cell))

@@ -24,6 +24,10 @@ import threading
 import time
 
 from schemas.messages import Health
+from schemas import keys
+from schemas.bus import Bus
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import add_site_arguments, site_from_args
 
 
 class RateMeter:
@@ -86,11 +90,6 @@ def render(site: str, alive: set[str], health: dict[str, tuple[int, Health]], ra
 
 
 def main(argv: list[str] | None = None) -> int:
-    from schemas import keys
-    from schemas.bus import Bus
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import add_site_arguments, site_from_args
-
     p = argparse.ArgumentParser(prog="sapcope status", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_site_arguments(p)

@@ -18,6 +18,12 @@ import collections
 import logging
 import threading
 import time
+from recorder.visual import TOPICS, VisualChannels
+from schemas import keys
+from schemas.bus import Bus
+from schemas.messages import Health, PlanCommand, RobotState, Tracks, WorldTruth
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import add_site_arguments, site_from_args
 
 log = logging.getLogger("sapcope.view")
 
@@ -26,7 +32,6 @@ def _channel_schemas() -> dict[str, object]:
     """The Foxglove message type of every visual topic."""
     from foxglove.messages import FrameTransforms, Grid, SceneUpdate
 
-    from recorder.visual import TOPICS
 
     kinds = {"/tf": FrameTransforms, "/viz/ps_field": Grid}
     return {topic: kinds.get(topic, SceneUpdate) for topic in TOPICS}
@@ -36,10 +41,6 @@ def serve(site, *, host: str = "127.0.0.1", port: int = 8765, stop: threading.Ev
           duration_s: float | None = None) -> int:
     import foxglove
 
-    from recorder.visual import VisualChannels
-    from schemas import keys
-    from schemas.bus import Bus
-    from schemas.messages import Health, PlanCommand, RobotState, Tracks, WorldTruth
 
     ctx = foxglove.Context()
     channels = {}
@@ -81,9 +82,6 @@ def serve(site, *, host: str = "127.0.0.1", port: int = 8765, stop: threading.Ev
 
 
 def main(argv: list[str] | None = None) -> int:
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import add_site_arguments, site_from_args
-
     p = argparse.ArgumentParser(prog="sapcope view", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_site_arguments(p)

@@ -36,7 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("recorder.view", "Serve the live bus to Foxglove over a WebSocket (tracks, bed, plan, field, coverage)."),
     "status": ("recorder.status", "Live terminal view of every process and node: liveliness, rates, latency, rejects."),
     "render": ("recorder.render", "Draw an MCAP recording's visual channels into a PNG."),
-    "track-error": ("recorder.track_error", "Track error of a recording against the sim's truth; re-run central on it."),
+    "track-error": ("sapcope.track_error", "Track error of a recording against the sim's truth; re-run central on it."),
 }
 
 

@@ -57,7 +57,8 @@ from schemas import keys
 from schemas.codec import MAX_PAYLOAD_BYTES, decode, encode
 from schemas.config.zenoh import ZenohConfig
 from schemas.errors import BusError, BusStopped, DecodeError
-from schemas.messages import Message
+from schemas.messages import Health, Message
+from schemas.shell.sd_notify import notifier
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -131,8 +132,6 @@ def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what:
     Raises BusError if the session can not be opened for a reason other than
     an unreachable router, BusStopped if ``stop`` is set while waiting.
     """
-    from schemas.shell.sd_notify import notifier  # systemd's watchdog keeps being fed while we wait
-
     if cfg.config_file is not None:
         try:
             with open(cfg.config_file, "rb"):
@@ -160,7 +159,7 @@ def open_session(cfg: ZenohConfig, *, stop: threading.Event | None = None, what:
                 next_log = now + WAIT_LOG_EVERY_S
             if attempts == 1:
                 notifier().ready()  # started: waiting for the router is a normal state of the service
-            notifier().tick()
+            notifier().tick()  # systemd's watchdog keeps being fed while we wait
             if stop is None:
                 time.sleep(delay)
             elif stop.wait(delay):
@@ -466,8 +465,6 @@ def run_router(zenoh_cfg: ZenohConfig, stop: threading.Event, *, site: str = "ro
     """Run a Zenoh router in this process until ``stop`` is set."""
     if zenoh_cfg.mode != "router":
         zenoh_cfg = zenoh_cfg.model_copy(update={"mode": "router"})
-    from schemas.shell.sd_notify import notifier
-
     sd = notifier()
     with open_session(zenoh_cfg, what="router"):
         where = ", ".join(zenoh_cfg.listen) or "the default endpoint"
@@ -487,8 +484,6 @@ class HealthReporter:
     """
 
     def __init__(self, bus: Bus, period_s: float = 1.0) -> None:
-        from schemas.messages import Health
-
         self._bus = bus
         self._period_ns = int(period_s * 1e9)
         self._next_ns = 0

@@ -8,11 +8,14 @@ do not lie inside another rectangle.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from schemas.config.world import HallwayConfig
+
+_TWO_PI = 2.0 * math.pi  # one turn [rad]
 
 
 def rotation(psi: np.ndarray | float) -> np.ndarray:
@@ -88,6 +91,11 @@ def rect_point_closest(pose: np.ndarray, length: float, width: float, points: np
     return closest, rect_point_distance(pose, length, width, points)
 
 
+def hallway_rects(hallway: HallwayConfig) -> np.ndarray:
+    """The free space's rectangles ``(M, 4)`` [x_min, x_max, y_min, y_max] of a HallwayConfig."""
+    return np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in hallway.segments], dtype=float)
+
+
 @dataclass(frozen=True)
 class HallwayGeometry:
     """Free space as rectangles ``rects (S, 4)`` [x_min, x_max, y_min, y_max], wall
@@ -102,7 +110,7 @@ class HallwayGeometry:
 
     @staticmethod
     def from_config(cfg: HallwayConfig) -> "HallwayGeometry":
-        rects = np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in cfg.segments], dtype=float)
+        rects = hallway_rects(cfg)
         walls, normals = _walls(rects)
         return HallwayGeometry(rects, walls, normals, _inner_corners(rects))
 
@@ -216,5 +224,23 @@ def _inner_corners(rects: np.ndarray) -> np.ndarray:
 
 
 def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - (np.pi - np.asarray(a, dtype=float)) % (2 * np.pi)
+    """Wrap angles to (-pi, pi]: a float -> a float, an array ``(...)`` -> an array ``(...)``.
+
+    The one wrap of the house. An angle already in (-pi, pi] is returned as it is; any other
+        w = ((a + pi) mod 2 pi) - pi  in [-pi, pi)   (mod with the sign of the divisor: np.mod, Python's %)
+    and then -pi -> pi. (The formula alone gives an angle in range back only up to the rounding
+    of a + pi; skipping it is exact and skips the costly fmod for nearly every call.)
+
+    Written so numba compiles it for float64: the tracking kernels compile this very function
+    (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at compile time
+    and keeps the float branch. The array branch is the same arithmetic, element by element.
+    """
+    if isinstance(a, float):
+        if -math.pi < a <= math.pi:
+            return a
+        w = (a + math.pi) % _TWO_PI - math.pi
+        return w + _TWO_PI if w <= -math.pi else w
+    a = np.asarray(a, dtype=float)
+    w = np.mod(a + np.pi, _TWO_PI) - np.pi
+    w = np.where(w <= -np.pi, w + _TWO_PI, w)
+    return np.where((a > -np.pi) & (a <= np.pi), a, w)[()]

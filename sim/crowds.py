@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from schemas.config.world import CorridorSegment, HallwayConfig
+from sim.hallway import hallway_geometry
+from sim.scenarios import scenario
 
 DATA = Path(__file__).resolve().parent / "data" / "crowds"
 ETH_CSV = DATA / "eth.csv"
@@ -91,8 +93,6 @@ def blind_walkers(name: str, seed: int, duration_s: float, *, hallway=None, dt: 
                   record_dt: float = 0.1) -> dict[int, np.ndarray]:
     """The social-force walkers of built-in scenario ``name`` (seed) walking ``duration_s`` with no bed,
     sampled every ``record_dt``: ``{id: (T, 3) [t, x, y]}``."""
-    from sim.hallway import hallway_geometry
-    from sim.scenarios import scenario
 
     sc = scenario(name, seed)
     peds = sc.pedestrians(hallway_geometry(hallway))

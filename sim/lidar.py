@@ -24,6 +24,7 @@ import numpy as np
 
 from edge_node.lidar.scan import LidarScan
 from schemas.config.sensors import LidarConfig
+from schemas.geometry import hallway_rects  # noqa: F401  (sim.lidar.hallway_rects: the free space for SimLidar's users)
 from sim.detector_noise import SimFrame
 from sim.skeleton import body_capsules, segment_distance
 
@@ -168,8 +169,3 @@ class SimLidar:
         hit_t = np.where(dist < rad, s_ * seg_len - np.sqrt(np.maximum(rad**2 - dist**2, 0.0)), np.inf)
         np.minimum.at(t, rl, np.where(hit_t > 0.05, hit_t, np.inf))
         return t
-
-
-def hallway_rects(hallway) -> np.ndarray:
-    """(M, 4) [x0, x1, y0, y1] from a HallwayConfig."""
-    return np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in hallway.segments], dtype=float)

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.geometry import rect_point_distance
+
 # A pause longer than this many sampling intervals between two samples is a gap in the track.
 GAP_FACTOR = 3.0
 # A person appearing this close to the robot's footprint (border to centre) is counted [m].
@@ -114,8 +116,6 @@ class PedestrianReplay:
         self._refresh()
         new = self.active & ~self._was_present
         if new.any() and robot_pose is not None:
-            from schemas.geometry import rect_point_distance
-
             length, width = robot_size if robot_size is not None else (2.6, 1.0)
             d = rect_point_distance(np.asarray(robot_pose, float), length, width, self.pos[new])
             self.warnings["appeared_near_robot"] += int((d <= NEAR_ROBOT_M).sum())

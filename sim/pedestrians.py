@@ -1,5 +1,7 @@
-"""Pedestrians of the simulated hallway: a vectorised social force model
-(Helbing & Molnar 1995, see ``central_layer.planning.sfm``) with waypoint goals.
+"""Pedestrians of the simulated hallway: a model of people, a vectorised social force model
+(Helbing & Molnar 1995; the force laws in ``schemas.social_force``) with waypoint goals.
+(The SFM baseline planner, ``central_layer.planning.sfm``, is a planner built on the same force
+laws; neither imports the other.)
 
 Each person walks its waypoints at its desired speed, reacts to the others
 (elliptical potential, field-of-view weighting), to the walls, and to the
@@ -17,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from schemas.geometry import HallwayGeometry, rect_point_closest, wrap_angle
-from central_layer.planning.sfm import elliptic_repulsion, view_weight, wall_repulsion
+from schemas.social_force import elliptic_repulsion, view_weight, wall_repulsion
 
 
 @dataclass(frozen=True)

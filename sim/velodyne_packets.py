@@ -25,6 +25,11 @@ import time
 
 import numpy as np
 
+from schemas.config import load_site
+from schemas.geometry import hallway_rects
+from sim.detector_noise import SimFrame
+from sim.lidar import SimLidar
+
 EL_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], dtype=float)
 BLOCKS, LASERS = 12, 16
 _RANGE_UNIT = 0.002
@@ -74,9 +79,6 @@ class VelodyneEmitter:
     people of `frame` (a sim.detector_noise.SimFrame, standing still) if given."""
 
     def __init__(self, lidar_cfg, hallway, address: tuple[str, int], seed: int = 0, frame=None) -> None:
-        from sim.detector_noise import SimFrame
-        from sim.lidar import SimLidar, hallway_rects
-
         self.cfg = lidar_cfg
         self.address = address
         self.sim = SimLidar(lidar_cfg, hallway_rects(hallway), np.random.default_rng(seed))
@@ -124,8 +126,6 @@ class VelodyneEmitter:
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-
-    from schemas.config import load_site
 
     ap = argparse.ArgumentParser(prog="python -m sim.velodyne_packets",
                                  description="Send a node's simulated LiDAR as VLP-16 UDP packets.")

@@ -54,6 +54,21 @@ from pathlib import Path
 
 import numpy as np
 
+from central_layer.plausibility import RobotStateScreen
+from schemas import keys
+from schemas.bus import Bus, RateLimitedLog
+from schemas.errors import ConfigError
+from schemas.geometry import HallwayGeometry
+from schemas.messages import Header, Health, RobotState, WorldTruth
+from schemas.shell.sd_notify import notifier
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import add_site_arguments, site_from_args
+from sim.crowds import free_space_override
+from sim.hallway import hallway_geometry
+from sim.ped_replay import PedestrianReplay
+from sim.scenarios import scenario
+from sim.skeleton import advance_phase, pose_joints, sample_bodies
+
 log = logging.getLogger("sapcope.sim")
 
 EXIT_DONE, EXIT_TIMEOUT = 0, 3
@@ -74,10 +89,7 @@ class TruthArrays:
 
 class WorldModel:
     """Pedestrians + their skeletons; pure (no clock, no I/O)."""
-
     def __init__(self, scenario, hallway, seed: int = 0, people=None) -> None:
-        from sim.skeleton import sample_bodies
-
         self.scenario = scenario
         # people: the scenario's social-force walkers, or a replay (sim.ped_replay.PedestrianReplay)
         self.peds = scenario.pedestrians(hallway) if people is None else people
@@ -93,16 +105,12 @@ class WorldModel:
 
     def step(self, dt: float, robot_pose: np.ndarray, robot_size, robot_velocity: np.ndarray) -> None:
         """Advance people by dt [s]; they react to the robot rectangle at robot_pose (3,)."""
-        from sim.skeleton import advance_phase
-
         self.peds.step(dt, robot_pose=robot_pose, robot_size=robot_size, robot_velocity=robot_velocity)
         speed = np.linalg.norm(self.peds.vel, axis=1)
         self.phase = advance_phase(self.phase, speed, self.bodies, dt)
         self.t += dt
 
     def truth(self) -> TruthArrays:
-        from sim.skeleton import pose_joints
-
         idx = np.flatnonzero(self.peds.active)
         pos = self.peds.pos[idx]
         vel = self.peds.vel[idx]
@@ -145,17 +153,11 @@ def goal_reached(robot_pose: np.ndarray, goal: np.ndarray, tolerance: float, sto
 
 class WorldNode:
     """The shell: bus, real-time loop, recording."""
-
     def __init__(self, site, scenario_name: str, seed: int, *, timeout_s: float, start_timeout_s: float,
                  wait_for_robot: bool, record: Path | None, pedestrians: Path | None = None) -> None:
-        from sim.hallway import hallway_geometry
-        from sim.scenarios import scenario
-
         self.site = site
         people = None
         if pedestrians is not None:
-            from sim.ped_replay import PedestrianReplay
-
             people = PedestrianReplay.load(pedestrians)   # ReplayFileError (a ValueError) names the file
             warn = {k: v for k, v in people.warnings.items() if v}
             if warn:
@@ -171,13 +173,10 @@ class WorldNode:
         self.robot_u = np.zeros(4)
         self.goal = np.asarray(self.scenario.goals[-1], dtype=float)
         self.tolerance = site.mpc.goal_tolerance_m
-        from schemas.geometry import HallwayGeometry
-        from central_layer.plausibility import RobotStateScreen
 
         self.robot_screen = RobotStateScreen(HallwayGeometry.from_config(site.hallway), site.plausibility,
                                              site.tracker, site.robot.v_max)
         self.rejected: dict[str, int] = {}
-        from schemas.bus import RateLimitedLog
 
         self._reject_log = RateLimitedLog("sim world", site.plausibility.log_every_s)
         self.timeout_s = timeout_s
@@ -194,8 +193,6 @@ class WorldNode:
         self._rec_u: list[np.ndarray] = []
 
     def _truth_message(self, stamp_ns: int, done: bool):
-        from schemas.messages import Header, WorldTruth
-
         tr = self.model.truth()
         return WorldTruth(
             header=Header(capture_ns=stamp_ns),
@@ -231,13 +228,8 @@ class WorldNode:
         return state.mode == "running"
 
     def run(self) -> int:
-        from schemas import keys
-        from schemas.bus import Bus
-        from schemas.messages import Health, RobotState, WorldTruth
-
         cfg = self.site.sim
         site = self.site.site
-        from schemas.shell.sd_notify import notifier
 
         sd = notifier()
         with Bus(self.site.zenoh, site=site, process="sim", source="world", stop=self.stop_event) as bus:
@@ -357,8 +349,6 @@ class WorldNode:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from schemas.shell.site_args import add_site_arguments
-
     p = argparse.ArgumentParser(
         prog="sapcope sim",
         description="Simulated world: pedestrians (social force) with walking COCO-17 skeletons, published "
@@ -383,17 +373,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import site_from_args
-
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")  # no-op under `sapcope`
-    from schemas.errors import ConfigError
 
     try:
         if args.free_space:
-            from sim.crowds import free_space_override
-
             args.overrides.append(free_space_override(args.free_space))
         site = site_from_args(args)
         node = WorldNode(

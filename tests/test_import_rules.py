@@ -14,8 +14,9 @@ literal name, is held to `RULES`:
 | `sim.*` | `schemas`, `sim`, the cores of `edge_node`, `central_layer`, `app_layer` (not their `node` shells) | the simulated world uses cores; nothing but the CLI, bench and tests uses it |
 | `recorder.*` | `schemas`, `recorder`, the cores | a process shell like the others: no `sim`, `bench`, `sapcope` |
 | `bench.*` | `schemas`, `bench`, `sim`, the cores | a leaf: harnesses over cores and the simulated world |
-| `sapcope.cli` | everything | the CLI wires sim, bench and the processes together |
-| `sapcope.*` | everything but `bench` | the launcher, demo and config tools |
+| `sapcope.*` | everything | the CLI and the launcher wire sim, bench and the processes together |
+
+Nothing outside `sapcope` (and the tests) imports `bench` or `sapcope`.
 
 and two rules across the table:
 
@@ -79,8 +80,7 @@ RULES: tuple[Rule, ...] = (
          "recorder/ is a process shell: schemas/ and cores (no sim, bench, sapcope)", deny=SHELLS),
     Rule("bench", ("schemas", "bench", "sim") + CORES, "bench/ is a leaf: sim and cores (no sapcope, recorder)",
          deny=SHELLS),
-    Rule("sapcope.cli", EVERYTHING, "the sapcope CLI wires everything"),
-    Rule("sapcope", tuple(p for p in EVERYTHING if p != "bench"), "only sapcope's CLI imports bench/"),
+    Rule("sapcope", EVERYTHING, "the sapcope CLI and launcher wire everything"),
 )
 
 ZENOH_OK = (
@@ -272,6 +272,8 @@ _CLEAN = {
     "bench/run.py": "import sim.world\n\ndef main():\n    from central_layer import tracker\n",
     "sapcope/__init__.py": "",
     "sapcope/cli.py": "import importlib\n\ndef main():\n    importlib.import_module('bench.run')\n",
+    "recorder/__init__.py": "",
+    "recorder/track.py": "import zenoh\nfrom central_layer import tracker\n",
 }
 
 
@@ -291,13 +293,14 @@ def test_checker_finds_nothing_in_a_clean_tree(tmp_path):
     ("central_layer/coverage.py", "def f():\n    from edge_node.pose import mle\n", 2, "edge_node.pose.mle",
      "function-level"),
     ("central_layer/ekf.py", "import zenoh\n", 1, "zenoh", "only the bus"),
-    ("sapcope/warmup.py", "import bench.run\n", 1, "bench.run", "only sapcope's CLI"),
-    ("recorder/track.py", "from bench.run import main\n", 1, "bench.run", "recorder/ is a process shell"),
+    ("edge_node/warm.py", "import sapcope.cli\n", 1, "sapcope.cli", "edge_node/ imports only"),
+    ("sim/noise.py", "from recorder import track\n", 1, "recorder.track", "sim/ may import cores"),
+    ("recorder/track2.py", "from bench.run import main\n", 1, "bench.run", "recorder/ is a process shell"),
     ("edge_node/node3.py", "import importlib\nimportlib.import_module('sapcope.cli')\n", 2, "sapcope.cli",
      "edge_node/ imports only"),
 ])
 def test_checker_fails_when_a_forbidden_import_is_added(tmp_path, rel, text, line, target, rule_word):
-    _write(tmp_path, _CLEAN | {"recorder/__init__.py": "", "app_layer/__init__.py": "", rel: text})
+    _write(tmp_path, _CLEAN | {"app_layer/__init__.py": "", rel: text})
     violations = check_tree(tmp_path)
     assert violations, f"the checker missed {rel} importing {target}"
     v = violations[0]

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from recorder.mcap_io import iter_records
-from recorder.track_error import rerun_central, score_recording
+from sapcope.track_error import rerun_central, score_recording
 from sapcope.system import LocalSystem
 
 from conftest import REPO

@@ -13,8 +13,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from schemas.shell.exit_codes import DeviceError
 
-class DriverError(OSError):
+
+class DriverError(DeviceError):
     """The actuator cannot be reached or refused the link."""
 
 

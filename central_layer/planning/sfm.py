@@ -1,16 +1,12 @@
-"""Social force model (Helbing & Molnar 1995) and the SFM robot baseline.
+"""The SFM robot baseline: the bed as a social-force agent (Helbing & Molnar 1995).
 
-Pedestrian alpha is pushed by beta through the elliptical potential
-    V(b) = V0 exp(-b / sigma),  2b = sqrt((|r| + |r - y|)^2 - |y|^2),  y = v_beta dt e_beta,
-where r = r_alpha - r_beta; the force is f = -grad_r V = (V0 / sigma) exp(-b/sigma) grad_r b with
-    grad_r b = (|r| + |r - y|) (r/|r| + (r - y)/|r - y|) / (4 b),
-weighted by 1 inside the field of view (angle to the walking direction <= phi) and c outside.
-Walls push with U(d) = U0 exp(-d / R): f = (U0 / R) exp(-d/R) n. The driving term is
-(v0 e - v) / tau. The robot baseline treats the bed as the agent: distances are
-taken from the rectangle's border, and the resulting desired CG velocity is
-followed like a vehicle (heading turned towards the velocity, no crabbing), slowing
-while the rate-limited steering lags the curvature the turn needs (as a driver does;
-without that the bed drove on straight into the end wall of the L).
+A planner, not a model of people: the force laws (elliptical potential between people, field of
+view weighting, walls; `schemas.social_force`) push on the bed's rectangle, distances taken from
+its border, and the resulting desired CG velocity is followed like a vehicle (heading turned
+towards the velocity, no crabbing), slowing while the rate-limited steering lags the curvature
+the turn needs (as a driver does; without that the bed drove on straight into the end wall of the
+L). The driving term is (v0 e - v) / tau. (The simulated people, `sim.pedestrians`, are a model
+of people built on the same force laws.)
 """
 
 from __future__ import annotations
@@ -20,34 +16,7 @@ import numpy as np
 from schemas import kinematics as kin
 from schemas.geometry import HallwayGeometry, wrap_angle, footprint_border_points, rect_point_closest, to_world
 from schemas.config.planning import MPCConfig, RobotConfig, SFMConfig
-
-
-def elliptic_repulsion(r: np.ndarray, y: np.ndarray, v0: float, sigma: float) -> np.ndarray:
-    """Helbing-Molnar force -grad V(b(r)) for separations ``r (..., 2)`` and steps ``y (..., 2)`` -> ``(..., 2)``."""
-    nr = np.linalg.norm(r, axis=-1)
-    ry = r - y
-    nry = np.linalg.norm(ry, axis=-1)
-    ny = np.linalg.norm(y, axis=-1)
-    s = nr + nry
-    b = 0.5 * np.sqrt(np.maximum(s * s - ny * ny, 1e-12))
-    grad_b = (s / (4.0 * np.maximum(b, 1e-9)))[..., None] * (
-        r / np.maximum(nr, 1e-9)[..., None] + ry / np.maximum(nry, 1e-9)[..., None]
-    )
-    return (v0 / sigma) * np.exp(-b / sigma)[..., None] * grad_b
-
-
-def view_weight(direction: np.ndarray, to_other: np.ndarray, half_fov: float, c: float) -> np.ndarray:
-    """1 when ``to_other`` lies within ``half_fov`` of ``direction`` (both ``(..., 2)``), else c."""
-    nd = np.linalg.norm(direction, axis=-1)
-    no = np.linalg.norm(to_other, axis=-1)
-    cosang = np.sum(direction * to_other, -1) / np.maximum(nd * no, 1e-12)
-    return np.where((nd < 1e-9) | (cosang >= np.cos(half_fov)), 1.0, c)
-
-
-def wall_repulsion(dist: np.ndarray, normals: np.ndarray, u0: float, r: float) -> np.ndarray:
-    """Sum over walls of (U0/R) exp(-d/R) n: dist ``(N, W)``, normals ``(W, 2)`` -> ``(N, 2)``."""
-    mag = (u0 / r) * np.exp(-dist / r)
-    return mag @ normals
+from schemas.social_force import elliptic_repulsion, view_weight, wall_repulsion
 
 
 class SocialForcePlanner:

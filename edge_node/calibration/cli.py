@@ -28,7 +28,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from edge_node.calibration.extrinsics import overlay, read_markers, solve_extrinsics
+from edge_node.calibration.intrinsics import BoardSpec, calibrate, read_video_frames, write_opencv_yaml
 from edge_node.calibration.site_text import camera_block, merge_camera
+from schemas.config import load_site
+from schemas.config.calibration_file import read_calibration
+from schemas.geometry import hallway_rects
 
 
 def _write(args, values: dict) -> None:
@@ -38,8 +43,6 @@ def _write(args, values: dict) -> None:
             raise SystemExit("--write needs --site FILE")
         path = Path(args.site)
         path.write_text(merge_camera(path.read_text(encoding="utf-8"), args.camera, values), encoding="utf-8")
-        from schemas.config import load_site
-
         load_site(path)  # the merged file still validates (ConfigError -> exit 2)
         print(f"merged into {path}")
 
@@ -51,8 +54,6 @@ def _intrinsic_values(K: np.ndarray, dist: np.ndarray, size) -> dict:
 
 
 def _intrinsics(args) -> int:
-    from edge_node.calibration.intrinsics import BoardSpec, calibrate, read_video_frames, write_opencv_yaml
-
     sx, _, sy = args.board.partition("x")
     spec = BoardSpec((int(sx), int(sy)), args.square_m, args.marker_m, args.dict)
     if args.video:
@@ -75,17 +76,11 @@ def _intrinsics(args) -> int:
 
 
 def _import(args) -> int:
-    from schemas.config.calibration_file import read_calibration
-
     _write(args, read_calibration(args.file))
     return 0
 
 
 def _extrinsics(args) -> int:
-    from edge_node.calibration.extrinsics import overlay, read_markers, solve_extrinsics
-    from schemas.config import load_site
-    from sim.lidar import hallway_rects
-
     site = load_site(args.site)
     node_id = args.camera.split("/")[0]
     cam = site.node(node_id).camera(args.camera)

@@ -27,7 +27,7 @@ EXIT_MISSING = 5
 
 
 class DeviceError(OSError):
-    """A sensor or actuator the config names can not be opened."""
+    """A sensor or actuator the config names can not be opened (the bridge's `DriverError` is one)."""
 
 
 class MissingResource(FileNotFoundError):
@@ -36,15 +36,13 @@ class MissingResource(FileNotFoundError):
 
 def exit_code(exc: BaseException) -> int | None:
     """The exit code of an unrecoverable error, or None for an unexpected one."""
-    from app_layer.drivers.base import DriverError
-
     if isinstance(exc, BusStopped):
         return EXIT_OK
     if isinstance(exc, ConfigError):
         return EXIT_CONFIG
     if isinstance(exc, BusError):
         return EXIT_BUS
-    if isinstance(exc, (DriverError, DeviceError)):
+    if isinstance(exc, DeviceError):  # app_layer's DriverError is one
         return EXIT_DEVICE
     if isinstance(exc, MissingResource):
         return EXIT_MISSING

@@ -5,14 +5,14 @@ from __future__ import annotations
 import signal
 import threading
 
+from schemas.shell.sd_notify import notifier
+
 
 def stop_event() -> threading.Event:
     """An event set by SIGTERM or SIGINT (call from the main thread)."""
     stop = threading.Event()
 
     def _handler(signum: int, frame: object) -> None:
-        from schemas.shell.sd_notify import notifier
-
         if not stop.is_set():
             notifier().stopping()  # systemd: the stop is under way (no-op outside systemd)
         stop.set()

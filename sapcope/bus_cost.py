@@ -1,4 +1,4 @@
-"""`python -m recorder.bus_cost RUN.mcap [--pairs 2] [--seconds 20] [--json PATH]`:
+"""`python -m sapcope.bus_cost RUN.mcap [--pairs 2] [--seconds 20] [--json PATH]`:
 what a recorder costs the bus itself, without the demo's CPU-heavy processes.
 
 A fresh router; the recording replayed at speed 1 as background traffic
@@ -19,15 +19,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from recorder.replay import replay
+from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
+from schemas import keys
+from schemas.bus import Bus
+from schemas.config import load_site
+from schemas.messages import PlanCommand
 
 
 def _phase(site, endpoint: str, seconds: float, recording: str, with_recorder: bool, log_dir: Path) -> dict:
-    from recorder.replay import replay
-    from schemas import keys
-    from schemas.bus import Bus
-    from schemas.messages import PlanCommand
-    from sapcope.launcher import Launcher, ProcessSpec, cli
-
     lat: list[float] = []
     with Launcher(log_dir) as launcher:
         with Bus(site.zenoh, site=site.site, process="probe", source="bench") as bus:
@@ -72,10 +72,7 @@ def site_path_of(site) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from schemas.config import load_site
-    from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
-
-    p = argparse.ArgumentParser(prog="python -m recorder.bus_cost", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m sapcope.bus_cost", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("recording")
     p.add_argument("--site", default=str(Path(__file__).resolve().parents[1] / "deploy" / "site.toml"))

@@ -30,6 +30,11 @@ import numpy as np
 
 from schemas.codec import decode
 from schemas.messages import Tracks, WorldTruth
+from bench.delay import Score
+from recorder.replay import replay
+from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
+from schemas.bus import Bus
+from schemas.config import load_site
 
 
 def _truth_series(path: str | Path) -> tuple[np.ndarray, list[dict[int, np.ndarray]]]:
@@ -71,7 +76,6 @@ class _Persons:
 
 def score_recording(path: str | Path, truth_path: str | Path | None = None) -> dict:
     """The tracks of ``path`` against the truth of ``truth_path`` (default the same file)."""
-    from bench.delay import Score
     from recorder.mcap_io import iter_records
 
     stamps, people = _truth_series(truth_path or path)
@@ -92,10 +96,6 @@ def score_recording(path: str | Path, truth_path: str | Path | None = None) -> d
 def rerun_central(recording: str | Path, out: str | Path, site_path: str | Path | None = None, *,
                   log_dir: str | Path | None = None, speed: float = 1.0, settle_s: float = 1.0) -> dict:
     """Re-run a fresh central layer on the recording's detections (module docstring); returns replay counters."""
-    from recorder.replay import replay
-    from schemas.bus import Bus
-    from schemas.config import load_site
-    from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
 
     out = Path(out)
     site_file = Path(site_path) if site_path else None
