@@ -312,6 +312,43 @@ def test_checker_fails_when_a_forbidden_import_is_added(tmp_path, rel, text, lin
 ENTRIES = ("sapcope.cli", "edge_node.node", "central_layer.node", "app_layer.node")
 
 
+def import_closure(root: Path, entry: str, packages=PACKAGES) -> dict[str, str]:
+    """Every module of ours that `entry` can load, following module- and function-level imports
+    (and the packages above each module): {module: the module that imports it first}."""
+    graph: dict[str, set[str]] = {}
+    for pkg in packages:
+        for path in sorted((root / pkg).rglob("*.py")):
+            for im in imports_of(root, path):
+                if im.target.split(".")[0] in packages:
+                    parts = im.target.split(".")
+                    graph.setdefault(im.module, set()).update(
+                        ".".join(parts[:k]) for k in range(1, len(parts) + 1) if _is_module(root, ".".join(parts[:k])))
+    seen, todo = {entry: ""}, [entry]
+    while todo:
+        m = todo.pop()
+        for t in sorted(graph.get(m, ())):
+            if t not in seen:
+                seen[t] = m
+                todo.append(t)
+    return seen
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+def test_process_entry_can_reach_no_simulator_and_no_benchmark(entry):
+    """Statically, with the imports inside functions too (the ones a start-up runs): no path from a
+    real-mode entry to `sim` or `bench`."""
+    seen = import_closure(ROOT, entry)
+
+    def path(m: str) -> str:
+        chain = [m]
+        while seen[chain[-1]]:
+            chain.append(seen[chain[-1]])
+        return " -> ".join(reversed(chain))
+
+    bad = sorted(m for m in seen if m.split(".")[0] in ("sim", "bench"))
+    assert not bad, f"{entry} can load {len(bad)} sim/bench module(s):\n" + "\n".join(path(m) for m in bad)
+
+
 @pytest.mark.parametrize("entry", ENTRIES)
 def test_process_entry_loads_no_simulator_and_no_benchmark(entry):
     code = (
