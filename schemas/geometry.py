@@ -226,21 +226,15 @@ def _inner_corners(rects: np.ndarray) -> np.ndarray:
 def wrap_angle(a):
     """Wrap angles to (-pi, pi]: a float -> a float, an array ``(...)`` -> an array ``(...)``.
 
-    The one wrap of the house. An angle already in (-pi, pi] is returned as it is; any other
-        w = ((a + pi) mod 2 pi) - pi  in [-pi, pi)   (mod with the sign of the divisor: np.mod, Python's %)
-    and then -pi -> pi. (The formula alone gives an angle in range back only up to the rounding
-    of a + pi; skipping it is exact and skips the costly fmod for nearly every call.)
+    The one wrap of the house:
+        w = pi - ((pi - a) mod 2 pi)      (mod with the sign of the divisor: np.mod, Python's %)
+    and the one rounding case that lands on -pi (a a few ulps beyond +-pi) moved to pi.
 
-    Written so numba compiles it for float64: the tracking kernels compile this very function
-    (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at compile time
-    and keeps the float branch. The array branch is the same arithmetic, element by element.
+    Written so numba compiles it for float64: the tracking and fusion kernels compile this very
+    function (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at
+    compile time. (An angle in range comes back only up to the rounding of pi - a, ~4e-16 rad.)
     """
-    if isinstance(a, float):
-        if -math.pi < a <= math.pi:
-            return a
-        w = (a + math.pi) % _TWO_PI - math.pi
-        return w + _TWO_PI if w <= -math.pi else w
-    a = np.asarray(a, dtype=float)
-    w = np.mod(a + np.pi, _TWO_PI) - np.pi
-    w = np.where(w <= -np.pi, w + _TWO_PI, w)
-    return np.where((a > -np.pi) & (a <= np.pi), a, w)[()]
+    if not isinstance(a, float):
+        a = np.asarray(a, dtype=float)
+    w = math.pi - (math.pi - a) % _TWO_PI
+    return w + _TWO_PI * (w <= -math.pi)

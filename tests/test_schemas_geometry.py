@@ -20,14 +20,26 @@ def _angles() -> np.ndarray:
     return np.concatenate([edges, rng.normal(0.0, 1.5, 3000), rng.uniform(-40.0, 40.0, 3000)])
 
 
+def _geometry_before(a: np.ndarray) -> np.ndarray:
+    """`schemas.geometry.wrap_angle` before the redesign (9c11db7): the planner's and the simulated
+    people's wrap, whose bits the planning figures depend on."""
+    return np.pi - (np.pi - np.asarray(a, dtype=float)) % (2 * np.pi)
+
+
 def _kernel_before(a: float) -> float:
-    """The tracking kernel's own wrap before the redesign (9c11db7), to show the kernels kept their bits."""
+    """The tracking kernel's own wrap before the redesign (9c11db7)."""
     if -math.pi < a <= math.pi:
         return a
     w = (a + math.pi) % (2.0 * math.pi) - math.pi
     if w <= -math.pi:
         w += 2.0 * math.pi
     return w
+
+
+def _turn_off(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """|x - y| on the circle: a wrap at the +-pi seam counts as no difference."""
+    d = np.abs(x - y)
+    return np.minimum(d, np.abs(d - 2.0 * math.pi))
 
 
 def test_wrap_angle_range_and_congruence():
@@ -37,8 +49,18 @@ def test_wrap_angle_range_and_congruence():
     turns = (a - w) / (2.0 * math.pi)
     assert np.allclose(turns, np.round(turns), rtol=0.0, atol=1e-9)
     inside = (a > -math.pi) & (a <= math.pi)
-    assert np.array_equal(w[inside], a[inside])  # an angle in range comes back as it is
+    assert _turn_off(w[inside], a[inside]).max() <= np.spacing(math.pi)  # in range: back up to one rounding
     assert wrap_angle(-math.pi) == math.pi and wrap_angle(3 * math.pi) == math.pi
+
+
+def test_wrap_angle_keeps_the_planners_bits():
+    """Bit for bit the wrap the planner and the simulated people used, but for the rounding case
+    that gave -pi (now pi, as the range says)."""
+    a = _angles()
+    old = _geometry_before(a)
+    fixed = old <= -math.pi
+    assert fixed.sum() <= 2
+    assert np.array_equal(wrap_angle(a)[~fixed], old[~fixed]) and np.all(wrap_angle(a)[fixed] == math.pi)
 
 
 def test_wrap_angle_float_and_array_branches_agree_bit_for_bit():
@@ -56,4 +78,7 @@ def test_kernels_compile_the_same_function_and_keep_their_bits():
     a = _angles()
     compiled = np.array([tracking_kernel.wrap_angle(float(v)) for v in a])
     assert np.array_equal(compiled, wrap_angle(a))
-    assert np.array_equal(compiled, np.array([_kernel_before(float(v)) for v in a]))
+    # the kernels' own wrap returned an angle in range as it was: now within one rounding of it
+    before = np.array([_kernel_before(float(v)) for v in a])
+    tol = 2.0 * np.spacing(np.maximum(np.abs(a), 2.0 * math.pi))  # the rounding of a +- pi
+    assert np.all(_turn_off(compiled, before) <= tol)
