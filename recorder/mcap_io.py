@@ -42,9 +42,9 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
 from schemas.codec import peek_header
+from schemas.config import load_site
 from schemas.errors import DecodeError
 from schemas.messages import MESSAGE_TYPES, Message
-from schemas.config import load_site
 
 log = logging.getLogger(__name__)
 PROFILE = "sapcope"

@@ -30,11 +30,11 @@ import threading
 import time
 from pathlib import Path
 
+from recorder.visual import VisualChannels
 from schemas import keys
+from schemas.bus import Bus, HealthReporter
 from schemas.codec import decode
 from schemas.errors import DecodeError
-from recorder.visual import VisualChannels
-from schemas.bus import Bus, HealthReporter
 from schemas.shell.signals import stop_event
 from schemas.shell.site_args import add_site_arguments, site_from_args
 

@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.codec import encode_map, peek_header
 from recorder.record import key_expressions
 from schemas.bus import Bus
+from schemas.codec import encode_map, peek_header
 from schemas.shell.signals import stop_event
 from schemas.shell.site_args import site_from_args
 

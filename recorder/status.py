@@ -23,9 +23,9 @@ import sys
 import threading
 import time
 
-from schemas.messages import Health
 from schemas import keys
 from schemas.bus import Bus
+from schemas.messages import Health
 from schemas.shell.signals import stop_event
 from schemas.shell.site_args import add_site_arguments, site_from_args
 

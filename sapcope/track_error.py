@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.codec import decode
-from schemas.messages import Tracks, WorldTruth
 from bench.delay import Score
 from recorder.replay import replay
 from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
 from schemas.bus import Bus
+from schemas.codec import decode
 from schemas.config import load_site
+from schemas.messages import Tracks, WorldTruth
 
 
 def _truth_series(path: str | Path) -> tuple[np.ndarray, list[dict[int, np.ndarray]]]:
