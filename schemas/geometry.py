@@ -233,6 +233,9 @@ def wrap_angle(a):
     Written so numba compiles it for float64: the tracking and fusion kernels compile this very
     function (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at
     compile time. (An angle in range comes back only up to the rounding of pi - a, ~4e-16 rad.)
+    Numba's on-disk cache of a kernel does not watch the files of the functions it compiles in:
+    after editing this one, delete `central_layer/__pycache__/*_kernel.*.nb[ic]` (the kernels'
+    equivalence tests fail on a stale cache).
     """
     if not isinstance(a, float):
         a = np.asarray(a, dtype=float)

@@ -82,3 +82,12 @@ def test_kernels_compile_the_same_function_and_keep_their_bits():
     before = np.array([_kernel_before(float(v)) for v in a])
     tol = 2.0 * np.spacing(np.maximum(np.abs(a), 2.0 * math.pi))  # the rounding of a +- pi
     assert np.all(_turn_off(compiled, before) <= tol)
+
+
+def test_a_kernel_that_compiles_it_in_wraps_bit_for_bit():
+    """`fusion_kernel.cluster_yaws` wraps in place with the compiled function inside its own code
+    (a stale numba cache of a kernel would keep an older wrap: this fails then)."""
+    a = _angles()
+    out = a.copy()
+    fusion_kernel.cluster_yaws(out, np.ones(a.size), 1.0, np.empty(a.size), np.empty(a.size, bool))
+    assert np.array_equal(out, wrap_angle(a))
