@@ -8,11 +8,14 @@ do not lie inside another rectangle.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from schemas.config.world import HallwayConfig
+
+_TWO_PI = 2.0 * math.pi  # one turn [rad]
 
 
 def rotation(psi: np.ndarray | float) -> np.ndarray:
@@ -88,6 +91,11 @@ def rect_point_closest(pose: np.ndarray, length: float, width: float, points: np
     return closest, rect_point_distance(pose, length, width, points)
 
 
+def hallway_rects(hallway: HallwayConfig) -> np.ndarray:
+    """The free space's rectangles ``(M, 4)`` [x_min, x_max, y_min, y_max] of a HallwayConfig."""
+    return np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in hallway.segments], dtype=float)
+
+
 @dataclass(frozen=True)
 class HallwayGeometry:
     """Free space as rectangles ``rects (S, 4)`` [x_min, x_max, y_min, y_max], wall
@@ -102,7 +110,7 @@ class HallwayGeometry:
 
     @staticmethod
     def from_config(cfg: HallwayConfig) -> "HallwayGeometry":
-        rects = np.array([[s.x_min, s.x_max, s.y_min, s.y_max] for s in cfg.segments], dtype=float)
+        rects = hallway_rects(cfg)
         walls, normals = _walls(rects)
         return HallwayGeometry(rects, walls, normals, _inner_corners(rects))
 
@@ -216,5 +224,20 @@ def _inner_corners(rects: np.ndarray) -> np.ndarray:
 
 
 def wrap_angle(a):
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - (np.pi - np.asarray(a, dtype=float)) % (2 * np.pi)
+    """Wrap angles to (-pi, pi]: a float -> a float, an array ``(...)`` -> an array ``(...)``.
+
+    The one wrap of the house:
+        w = pi - ((pi - a) mod 2 pi)      (mod with the sign of the divisor: np.mod, Python's %)
+    and the one rounding case that lands on -pi (a a few ulps beyond +-pi) moved to pi.
+
+    Written so numba compiles it for float64: the tracking and fusion kernels compile this very
+    function (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at
+    compile time. (An angle in range comes back only up to the rounding of pi - a, ~4e-16 rad.)
+    Numba's on-disk cache of a kernel does not watch the files of the functions it compiles in:
+    after editing this one, delete `central_layer/__pycache__/*_kernel.*.nb[ic]` (the kernels'
+    equivalence tests fail on a stale cache).
+    """
+    if not isinstance(a, float):
+        a = np.asarray(a, dtype=float)
+    w = math.pi - (math.pi - a) % _TWO_PI
+    return w + _TWO_PI * (w <= -math.pi)
