@@ -50,7 +50,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -59,11 +61,26 @@ from app_layer.drivers import make_driver
 from app_layer.drivers.base import Driver, DriverError, Feedback
 from app_layer.separation import SeparationCap, SeparationMonitor
 from app_layer.watchdog import BridgeController, Mode
+from schemas import keys
 from schemas import kinematics
+from schemas.bus import Bus
+from schemas.errors import ConfigError
+from schemas.messages import Header, Health, PlanCommand, RobotState, Tracks
+from schemas.shell.exit_codes import EXIT_DEVICE
+from schemas.shell.sd_notify import notifier
+from schemas.shell.signals import stop_event
+from schemas.shell.site_args import add_site_arguments, site_from_args
+from schemas.signing import REASONS as ORIGIN_REASONS
+from schemas.signing import KeyFileError, Verifier
 
 log = logging.getLogger("sapcope.bridge")
 
-LATENCY_WINDOW = 20000
+LATENCY_WINDOW = 20000  # capture->command latencies kept for the percentiles (about 7 min at 50 Hz)
+HEALTH_PERIOD_S = 1.0  # Health message period (s)
+STOP_GRACE_S = 2.0  # a stop ramp that takes this much longer than planned ends anyway (s)
+
+# (site, bridge section) -> the simulated driver; `sapcope bridge` plugs in sim.bed_driver.sim_driver
+DriverFactory = Callable[[Any, Any], Driver]
 
 
 class LimitsLooserThanRobot(ValueError):
@@ -91,9 +108,6 @@ class BridgeNode:
     """The bridge's shell: bus endpoints, control loop, counters."""
 
     def __init__(self, site, bridge, driver: Driver, *, stats_json: Path | None = None) -> None:
-        from schemas import keys
-        from schemas.bus import Bus
-
         self.site = site
         self.cfg = bridge
         self.robot_id = bridge.robot_id
@@ -119,8 +133,6 @@ class BridgeNode:
         self._keys = keys
         self.verifier = None
         if bridge.command_public_key is not None:
-            from schemas.signing import Verifier
-
             self.verifier = Verifier.from_file(bridge.command_public_key)  # KeyFileError: a one-line message
 
     # -- bus callbacks (Zenoh thread) ------------------------------------------------
@@ -228,8 +240,6 @@ class BridgeNode:
 
     # -- messages -------------------------------------------------------------------
     def robot_state(self, stamp_ns: int):
-        from schemas.messages import Header, RobotState
-
         fb = self.feedback
         faults = list(fb.faults)
         if self.ctrl.trip_reason:
@@ -252,8 +262,6 @@ class BridgeNode:
     def rejected(self) -> dict[str, int]:
         with self._inbox_lock:
             total = collections.Counter(self.gate_rejected)
-        from schemas.signing import REASONS as ORIGIN_REASONS
-
         for reason, n in self._bus.rejected().items():
             total[reason if reason in ORIGIN_REASONS else f"{MALFORMED}:{reason}"] += n
         return dict(total)
@@ -274,8 +282,6 @@ class BridgeNode:
         }
 
     def health(self):
-        from schemas.messages import Health
-
         stats = self.stats()
         degraded = self.ctrl.mode is Mode.ESTOP or bool(self.feedback.faults)
         return Health(
@@ -298,66 +304,78 @@ class BridgeNode:
 
     # -- main loop --------------------------------------------------------------------
     def run(self) -> int:
-        from schemas.messages import Health, PlanCommand, RobotState, Tracks
-
-        from schemas.shell.sd_notify import notifier
-
+        """Join the bus, run the control loop until stopped (then ramp to standstill), report; exit code."""
         sd = notifier()
-        keys, site = self._keys, self.site.site
         self._bus.stop = self.stop_event  # SIGTERM while waiting for the router ends the wait
         with self._bus as bus:
-            bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command,
-                           verifier=self.verifier)
-            if self.verifier is None:
-                log.warning("bridge.command_public_key is not set: commands are NOT authenticated; any session "
-                            "that can publish on %s can command the bed (within the limits)",
-                            keys.command(site, self.robot_id))
-            # the separation monitor believes only the central layer's (signed) tracks, as the gate its commands
-            bus.subscriber(keys.tracks(site), Tracks, callback=self._on_tracks, verifier=self.verifier)
-            state_pub = bus.publisher(keys.robot_state(site, self.robot_id), RobotState)
-            health_pub = bus.publisher(keys.health(site, "bridge", self.robot_id), Health)
-            period = 1.0 / self.cfg.control_rate_hz
-            state_period = 1.0 / self.cfg.state_rate_hz
-            start = last = time.monotonic()
-            next_state = next_health = start
-            k = 0
+            state_pub, health_pub = self._endpoints(bus)
             log.info(
                 "bridge running: robot %s, driver %s, commands from %s, watchdog %.2f s",
                 self.robot_id, self.cfg.driver, ",".join(self.cfg.allowed_sources), self.cfg.watchdog_timeout_s,
             )
-            print(f"bridge running: robot {self.robot_id} on site {site}", flush=True)
+            print(f"bridge running: robot {self.robot_id} on site {self.site.site}", flush=True)
             sd.ready(f"bridge running: robot {self.robot_id}")
-            stopping_since = None
-            while True:
-                now = time.monotonic()
-                if self.stop_event.is_set() and stopping_since is None:
-                    stopping_since = now
-                    self._shutting_down = True
-                    self.ctrl.request_stop(now)
-                    log.info("stop requested: ramping to standstill (%.2f s)", self.ctrl.time_to_stop())
-                self.tick(now, now - last)
-                last = now
-                if now >= next_state:
-                    state_pub.put(self.robot_state(time.time_ns()))
-                    next_state += state_period
-                    if next_state < now:  # fell behind: do not burst
-                        next_state = now + state_period
-                if now >= next_health:
-                    health_pub.put(self.health())
-                    next_health = now + 1.0
-                if stopping_since is not None and (
-                    not np.any(self.ctrl.u[:2]) or now - stopping_since > self.ctrl.time_to_stop() + 2.0
-                ):
-                    state_pub.put(self.robot_state(time.time_ns()))
-                    health_pub.put(self.health())
-                    break
-                sd.tick()  # systemd's watchdog: this loop is alive
-                k += 1
-                sleep = start + k * period - time.monotonic()
-                if sleep > 0:
-                    time.sleep(sleep)
-                else:
-                    start, k = time.monotonic(), 0  # overrun: restart the schedule
+            self._control_loop(state_pub, health_pub, sd)
+        return self._finish()
+
+    def _endpoints(self, bus):
+        """Subscribe commands and tracks (both verified when a key is set); -> (RobotState, Health) publishers."""
+        keys, site = self._keys, self.site.site
+        bus.subscriber(keys.command(site, self.robot_id), PlanCommand, callback=self._on_command,
+                       verifier=self.verifier)
+        if self.verifier is None:
+            log.warning("bridge.command_public_key is not set: commands are NOT authenticated; any session "
+                        "that can publish on %s can command the bed (within the limits)",
+                        keys.command(site, self.robot_id))
+        # the separation monitor believes only the central layer's (signed) tracks, as the gate its commands
+        bus.subscriber(keys.tracks(site), Tracks, callback=self._on_tracks, verifier=self.verifier)
+        return (bus.publisher(keys.robot_state(site, self.robot_id), RobotState),
+                bus.publisher(keys.health(site, "bridge", self.robot_id), Health))
+
+    def _control_loop(self, state_pub, health_pub, sd) -> None:
+        """Tick at control_rate_hz, RobotState at state_rate_hz, Health every HEALTH_PERIOD_S, until the
+        stop ramp has reached standstill (or overrun its time by STOP_GRACE_S)."""
+        period = 1.0 / self.cfg.control_rate_hz
+        state_period = 1.0 / self.cfg.state_rate_hz
+        start = last = time.monotonic()
+        next_state = next_health = start
+        k = 0
+        stopping_since = None
+        while True:
+            now = time.monotonic()
+            if self.stop_event.is_set() and stopping_since is None:
+                stopping_since = now
+                self._shutting_down = True
+                self.ctrl.request_stop(now)
+                log.info("stop requested: ramping to standstill (%.2f s)", self.ctrl.time_to_stop())
+            self.tick(now, now - last)
+            last = now
+            if now >= next_state:
+                state_pub.put(self.robot_state(time.time_ns()))
+                next_state += state_period
+                if next_state < now:  # fell behind: do not burst
+                    next_state = now + state_period
+            if now >= next_health:
+                health_pub.put(self.health())
+                next_health = now + HEALTH_PERIOD_S
+            if stopping_since is not None and self._stopped(now - stopping_since):
+                state_pub.put(self.robot_state(time.time_ns()))
+                health_pub.put(self.health())
+                return
+            sd.tick()  # systemd's watchdog: this loop is alive
+            k += 1
+            sleep = start + k * period - time.monotonic()
+            if sleep > 0:
+                time.sleep(sleep)
+            else:
+                start, k = time.monotonic(), 0  # overrun: restart the schedule
+
+    def _stopped(self, stopping_for_s: float) -> bool:
+        """The stop ramp is done: the wheels stand, or the ramp overran its time by STOP_GRACE_S."""
+        return not np.any(self.ctrl.u[:2]) or stopping_for_s > self.ctrl.time_to_stop() + STOP_GRACE_S
+
+    def _finish(self) -> int:
+        """Release the driver, write --stats-json, print the summary line; the exit code."""
         self.driver.close()
         stats = self.stats()
         if self.stats_json is not None:
@@ -371,17 +389,7 @@ class BridgeNode:
         return 0
 
 
-def start_pose(site) -> np.ndarray:
-    """The simulated bed starts where the site's scenario puts the robot."""
-    from sim.scenarios import scenario
-
-    sc = scenario(site.sim.scenario, seed=site.sim.seed)
-    return np.asarray(sc.robot_start, dtype=float)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from schemas.shell.site_args import add_site_arguments
-
     p = argparse.ArgumentParser(
         prog="sapcope bridge",
         description="Bed actuator bridge: obeys PlanCommands from the central layer only, enforces "
@@ -395,37 +403,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from schemas.shell.signals import stop_event
-    from schemas.shell.site_args import site_from_args
-
+def main(argv: list[str] | None = None, *, sim_driver: DriverFactory | None = None) -> int:
+    """Run the bridge. `sim_driver` builds the simulated driver of a site whose `bridge.driver` is
+    "sim" (`sapcope bridge` plugs in `sim.bed_driver.sim_driver`)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s bridge %(levelname)s %(message)s")  # no-op under `sapcope`
-    from schemas.errors import ConfigError
-
     try:
         site = site_from_args(args)
         bridge = site.bridge
         if args.robot is not None and args.robot != bridge.robot_id:
             bridge = bridge.model_copy(update={"robot_id": args.robot})
         check_limits_against_robot(bridge, site.robot, site.mpc.t_s)
+        if bridge.driver == "sim" and sim_driver is None:
+            raise ConfigError("bridge.driver = 'sim' needs the simulated bed plant: run the bridge with "
+                              "`sapcope bridge` (which plugs in sim.bed_driver), or set bridge.driver = 'serial'")
     except (ConfigError, LimitsLooserThanRobot) as exc:
         print(f"sapcope bridge: {exc}", file=sys.stderr)
         return 2
     try:
-        if bridge.driver == "sim":
-            from app_layer.drivers.sim_plant import SimPlantDriver
-
-            driver = SimPlantDriver.from_config(site.robot, seed=bridge.plant_seed, start_pose=start_pose(site))
-        else:
-            driver = make_driver(bridge, site.robot)
+        driver = sim_driver(site, bridge) if bridge.driver == "sim" else make_driver(bridge)
     except DriverError as exc:
-        from schemas.shell.exit_codes import EXIT_DEVICE
-
         print(f"sapcope bridge: {exc}", file=sys.stderr)
         return EXIT_DEVICE
-    from schemas.signing import KeyFileError
-
     try:
         node = BridgeNode(site, bridge, driver, stats_json=args.stats_json)
     except KeyFileError as exc:

@@ -66,6 +66,7 @@ PERSON = 0  # Tracks.PERSON
 STANDSTILL_MPS = 0.02  # below this measured CG speed the direction of travel is unknown
 K_MAX = 3.0  # bound of k_j, which grows without bound as the bed turns on the spot (|v| -> 0)
 NS = 1e-9
+ZERO_LENGTH = 1e-9  # a distance (m) or direction norm below this counts as zero: no direction from it
 
 REASONS = ("clear", "near", "stale", "dead", "disabled")
 
@@ -151,10 +152,7 @@ class SeparationMonitor:
             return SeparationCap(math.inf, "disabled", math.inf, 0.0)
         if self._stamp_ns is None:
             return SeparationCap(0.0, "dead", math.inf, 0.0)
-        age_s = (int(now_ns) - self._stamp_ns) * NS  # extrapolation span of the people
-        fresh_s = max(age_s, (int(now_ns) - self._received_ns) * NS)  # staleness
-        if self._capture_ns is not None:
-            fresh_s = max(fresh_s, (int(now_ns) - self._capture_ns) * NS - cfg.data_latency_s)
+        age_s, fresh_s = self._ages(now_ns)
         if fresh_s > cfg.dead_after_s:
             return SeparationCap(0.0, "dead", math.inf, 0.0)
         pose = np.asarray(robot_pose, dtype=float)[:3]
@@ -165,49 +163,48 @@ class SeparationMonitor:
             return SeparationCap(0.0, "dead", math.inf, 0.0)  # no trustworthy own state: stand
         speed, nearest, closing = math.inf, math.inf, 0.0
         if len(self._pos):
-            # p_j = p_j(stamp) + v_j (t_now - t_stamp)   (P, 2)
-            p = self._pos + self._vel * max(age_s, 0.0)
-            q, dist = rect_point_closest(pose, self.length, self.width, p)
-            gap = dist - self._radius  # d_j (P,)
-            rel = p - q
-            norm = np.linalg.norm(rel, axis=1)
-            # n_j points from the bed to the person; inside the rectangle: from the CG
-            inside = norm < 1e-9
-            rel = np.where(inside[:, None], p - pose[:2], rel)
-            norm = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
-            n = rel / norm[:, None]
-            c = np.maximum(0.0, -np.einsum("pi,pi->p", self._vel, n))  # c_j (P,)
-            v_norm = float(np.hypot(vel[0], vel[1]))
-            if v_norm >= STANDSTILL_MPS:
-                # border point velocity v + omega x (q - P), per unit of bed speed   (P, 2)
-                arm = q - pose[:2]
-                v_q = (vel[None, :] + omega * np.stack([-arm[:, 1], arm[:, 0]], 1)) / v_norm
-                k = np.minimum(np.maximum(0.0, np.einsum("pi,pi->p", v_q, n)), K_MAX)  # k_j (P,)
-            else:
-                e = None
-                if travel_dir is not None:
-                    td = np.asarray(travel_dir, dtype=float)[:2]
-                    td_norm = float(np.hypot(td[0], td[1]))
-                    if np.isfinite(td_norm) and td_norm > 1e-9:
-                        e = td / td_norm
-                k = np.ones(len(p)) if e is None else np.maximum(0.0, n @ e)
-            t_r, a = cfg.reaction_time_s, cfg.decel_mps2
-            # D_j = d_j - m - c_j T_r, A_j = k_j/(2a), B_j = k_j T_r + c_j/a
-            big_d = gap - cfg.margin_m - c * t_r
-            big_a = k / (2.0 * a)
-            big_b = k * t_r + c / a
-            # v_j = 2 D_j / (B_j + sqrt(B_j^2 + 4 A_j D_j)); A_j = B_j = 0 -> inf; else D_j <= 0 -> 0
-            den = big_b + np.sqrt(big_b**2 + 4.0 * big_a * np.maximum(big_d, 0.0))
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # B_j tiny: v_j -> inf
-                v_j = np.where(big_b <= 0.0, np.inf, np.where(big_d <= 0.0, 0.0, 2.0 * big_d / den))
-            j = int(np.argmin(v_j))
-            speed = float(v_j[j])
-            i_near = int(np.argmin(gap))
-            nearest = float(gap[i_near])
-            closing = float(c[i_near])
+            speed, nearest, closing = self._people_cap(pose, vel, omega, age_s, travel_dir)
         if fresh_s > cfg.stale_after_s:
             return SeparationCap(min(speed, cfg.creep_mps), "stale", nearest, closing)
         return SeparationCap(speed, "clear" if math.isinf(speed) else "near", nearest, closing)
+
+    def _ages(self, now_ns: int) -> tuple[float, float]:
+        """(extrapolation span of the people, staleness of the data) at now_ns, both s."""
+        age_s = (int(now_ns) - self._stamp_ns) * NS  # extrapolation span of the people
+        fresh_s = max(age_s, (int(now_ns) - self._received_ns) * NS)  # staleness
+        if self._capture_ns is not None:
+            fresh_s = max(fresh_s, (int(now_ns) - self._capture_ns) * NS - self.cfg.data_latency_s)
+        return age_s, fresh_s
+
+    def _people_cap(self, pose: np.ndarray, vel: np.ndarray, omega: float, age_s: float,
+                    travel_dir: np.ndarray | None) -> tuple[float, float, float]:
+        """(cap speed over the people, nearest gap d_j, that person's closing speed c_j) (module docstring)."""
+        cfg = self.cfg
+        # p_j = p_j(stamp) + v_j (t_now - t_stamp)   (P, 2)
+        p = self._pos + self._vel * max(age_s, 0.0)
+        q, dist = rect_point_closest(pose, self.length, self.width, p)
+        gap = dist - self._radius  # d_j (P,)
+        rel = p - q
+        norm = np.linalg.norm(rel, axis=1)
+        # n_j points from the bed to the person; inside the rectangle: from the CG
+        inside = norm < ZERO_LENGTH
+        rel = np.where(inside[:, None], p - pose[:2], rel)
+        norm = np.maximum(np.linalg.norm(rel, axis=1), ZERO_LENGTH)
+        n = rel / norm[:, None]
+        c = np.maximum(0.0, -np.einsum("pi,pi->p", self._vel, n))  # c_j (P,)
+        k = _approach_factor(n, q, pose, vel, omega, travel_dir)
+        t_r, a = cfg.reaction_time_s, cfg.decel_mps2
+        # D_j = d_j - m - c_j T_r, A_j = k_j/(2a), B_j = k_j T_r + c_j/a
+        big_d = gap - cfg.margin_m - c * t_r
+        big_a = k / (2.0 * a)
+        big_b = k * t_r + c / a
+        # v_j = 2 D_j / (B_j + sqrt(B_j^2 + 4 A_j D_j)); A_j = B_j = 0 -> inf; else D_j <= 0 -> 0
+        den = big_b + np.sqrt(big_b**2 + 4.0 * big_a * np.maximum(big_d, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # B_j tiny: v_j -> inf
+            v_j = np.where(big_b <= 0.0, np.inf, np.where(big_d <= 0.0, 0.0, 2.0 * big_d / den))
+        j = int(np.argmin(v_j))
+        i_near = int(np.argmin(gap))
+        return float(v_j[j]), float(gap[i_near]), float(c[i_near])
 
     # -- apply ----------------------------------------------------------------------
     def limit(self, u: np.ndarray, cap: SeparationCap) -> np.ndarray:
@@ -225,3 +222,23 @@ class SeparationMonitor:
             out[:2] *= scale
             self.interventions[cap.reason] += 1
         return out
+
+
+def _approach_factor(n: np.ndarray, q: np.ndarray, pose: np.ndarray, vel: np.ndarray, omega: float,
+                     travel_dir: np.ndarray | None) -> np.ndarray:
+    """k_j (P,): how fast the bed's nearest border point q_j (P, 2) approaches person j along n_j (P, 2),
+    per unit of bed speed. Moving: the border point's velocity v + omega x (q - P), capped at K_MAX;
+    standing (speed < STANDSTILL_MPS): along the commanded travel direction, or 1 (any direction)."""
+    v_norm = float(np.hypot(vel[0], vel[1]))
+    if v_norm >= STANDSTILL_MPS:
+        # border point velocity v + omega x (q - P), per unit of bed speed   (P, 2)
+        arm = q - pose[:2]
+        v_q = (vel[None, :] + omega * np.stack([-arm[:, 1], arm[:, 0]], 1)) / v_norm
+        return np.minimum(np.maximum(0.0, np.einsum("pi,pi->p", v_q, n)), K_MAX)  # k_j (P,)
+    e = None
+    if travel_dir is not None:
+        td = np.asarray(travel_dir, dtype=float)[:2]
+        td_norm = float(np.hypot(td[0], td[1]))
+        if np.isfinite(td_norm) and td_norm > ZERO_LENGTH:
+            e = td / td_norm
+    return np.ones(len(n)) if e is None else np.maximum(0.0, n @ e)

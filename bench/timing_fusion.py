@@ -4,9 +4,10 @@ One case = one instant of 4 nodes x 10 people (every person seen by every
 node's two cameras, 8 views each) through the delay-aware tracker: cross-node
 association, the multi-view MLE of all 10 people (edge solver, warm start
 from the nodes' refined skeletons), and the EKF/IMM predict + update of 10
-confirmed tracks. The input frames are synthetic but shaped like the edge
-node's: per view and joint a Gaussian elongated along the camera ray
-(0.5 m along, 0.03 m across), the node's refined skeleton 2 cm off the truth.
+confirmed tracks. The input frames (`central_layer.warmup.synthetic_frames`,
+the central layer's own warm-up frames) are synthetic but shaped like the edge
+node's: per view and joint a Gaussian elongated along the camera ray (0.5 m
+along, 0.03 m across), the node's refined skeleton 2 cm off the truth.
 Reference: the same step with the MLE replaced by the planar information
 fusion of the nodes' positions (what remains without the solver). The nodes'
 clocks agree here, so the tracker runs without online clock-offset estimation
@@ -19,65 +20,9 @@ import time
 
 import numpy as np
 
-from central_layer.frames import NodeFrame
 from central_layer.tracker import Tracker
+from central_layer.warmup import N_NODES, N_PEOPLE, synthetic_frames
 from schemas.config.tracking import TrackerConfig
-
-N_NODES, N_PEOPLE = 4, 10
-
-
-def _views(joints: np.ndarray, cam: np.ndarray, rng: np.random.Generator):
-    """Back-projection-like Gaussians of joints (P, 17, 3) seen from camera position cam (3,)."""
-    ray = joints - cam
-    e = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
-    along, across = 0.5, 0.03
-    cov = across**2 * np.eye(3) + (along**2 - across**2) * e[..., :, None] * e[..., None, :]
-    noise = rng.normal(size=joints.shape) * across + rng.normal(size=joints.shape[:-1] + (1,)) * 0.15 * e
-    return joints + noise, cov
-
-
-def synthetic_frames(t: float, positions: np.ndarray, yaw: np.ndarray, rng: np.random.Generator) -> list[NodeFrame]:
-    """One frame per node at time t for people at positions (P, 2), yaw (P,)."""
-    from edge_node.pose.anthropometry import template_pose
-
-    P = positions.shape[0]
-    stature = np.full(P, 1.72)
-    truth = template_pose(stature, positions, yaw)
-    frames = []
-    for k in range(N_NODES):
-        centre = np.array([2.0 + 3.5 * k, 0.0])
-        cams = [np.array([centre[0] - 1.5, centre[1], 3.0]), np.array([centre[0] + 1.5, centre[1], 3.0])]
-        vm, vc, vp = [], [], []
-        for cam in cams:
-            m, c = _views(truth, cam, rng)
-            vm.append(m)
-            vc.append(c)
-            vp.append(np.arange(P))
-        joints = truth + rng.normal(0, 0.02, truth.shape)
-        pos = 0.5 * (joints[:, 11, :2] + joints[:, 12, :2])
-        pose = np.concatenate([pos, yaw[:, None]], 1)
-        pose_cov = np.broadcast_to(np.diag([0.05**2, 0.05**2, 0.15**2]), (P, 3, 3)).copy()
-        frames.append(
-            NodeFrame(
-                node_id=f"isn{k + 1}",
-                stamp=t,
-                arrival=t,
-                pose=pose,
-                pose_cov=pose_cov,
-                score=np.ones(P),
-                view_person=np.concatenate(vp),
-                view_mean=np.concatenate(vm),
-                view_cov=np.concatenate(vc),
-                view_valid=np.ones((2 * P, 17), bool),
-                lidar_mean=np.zeros((P, 17, 3)),
-                lidar_cov=np.broadcast_to(np.eye(3), (P, 17, 3, 3)).copy(),
-                lidar_valid=np.zeros((P, 17), bool),
-                joints=joints,
-                joints_valid=np.ones((P, 17), bool),
-                stature=stature,
-            )
-        )
-    return frames
 
 
 def measure(reps: int, seed: int = 0, multiview: bool = True) -> list[float]:

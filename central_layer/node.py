@@ -54,7 +54,8 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     from schemas import keys
     from schemas.bus import Bus, HealthReporter
     from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
-    from sapcope.warmup import freeze_startup_objects, warm_central
+    from central_layer.warmup import warm_central
+    from schemas.shell.startup import freeze_startup_objects
 
     stop = stop or threading.Event()
     signer = None

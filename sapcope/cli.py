@@ -3,6 +3,10 @@ config checker.
 
 Each subcommand forwards its arguments to the ``main(argv)`` of the module
 that implements it, so `sapcope <command> --help` is that module's own help.
+Only the module of the command that runs is imported (a real-mode process
+loads nothing of the simulator or the benchmarks); `sapcope edge` and `sapcope
+bridge` plug the simulated frame source / driver into their process shells
+(`sapcope.edge`, `sapcope.bridge`) when the site asks for them.
 """
 
 from __future__ import annotations
@@ -21,9 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "Run the whole distributed system on one machine on a simulated hallway "
         "(embedded router, world, two edge nodes, central layer, bed bridge).",
     ),
-    "edge": ("edge_node.node", "Run an infrastructure sensor node (ISN): cameras + LiDAR -> NodeDetections."),
+    "edge": ("sapcope.edge", "Run an infrastructure sensor node (ISN): cameras + LiDAR -> NodeDetections."),
     "central": ("central_layer.node", "Run the central layer: fusion, tracking, delay compensation, MPC planner."),
-    "bridge": ("app_layer.node", "Run the bed actuator bridge: command gate, limits, watchdog, driver, RobotState."),
+    "bridge": ("sapcope.bridge", "Run the bed actuator bridge: command gate, limits, watchdog, driver, RobotState."),
     "sim": ("sim.world_node", "Run the simulated world: pedestrians, the bed's plant, WorldTruth."),
     "router": ("sapcope.router", "Run a Zenoh router from Python (the demo's embedded router)."),
     "proxy": ("sapcope.delay_proxy", "Run a userspace TCP delay proxy (latency, jitter, stalls) in front of a router."),

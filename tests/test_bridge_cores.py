@@ -225,7 +225,7 @@ def test_stop_time_formula():
 
 def test_sim_driver_follows_limited_commands_and_stops():
     from app_layer.drivers.base import Driver
-    from app_layer.drivers.sim_plant import SimPlantDriver
+    from sim.bed_driver import SimPlantDriver
     from schemas.config.planning import RobotConfig
 
     driver = SimPlantDriver.from_config(RobotConfig(), seed=1, start_pose=(1.5, 0.0, 0.0))

@@ -259,7 +259,7 @@ def test_bridge_process_with_the_serial_driver(router_port, tmp_path):
     """`sapcope bridge` with driver=serial against the simulated board on a pty."""
     import os
 
-    from app_layer.drivers.board_sim import open_board
+    from sim.board_sim import open_board
     from schemas.config.planning import RobotConfig
     from sim.bed_plant import BedPlant
 

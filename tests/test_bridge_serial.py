@@ -147,7 +147,7 @@ def test_open_missing_port_raises_driver_error():
 
 
 def test_serial_driver_drives_the_simulated_board_and_its_watchdog():
-    from app_layer.drivers.board_sim import BOARD_WATCHDOG_S, open_board
+    from sim.board_sim import BOARD_WATCHDOG_S, open_board
     from schemas.config.planning import RobotConfig
     from sim.bed_plant import BedPlant
 

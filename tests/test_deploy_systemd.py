@@ -191,7 +191,7 @@ class Site:
 
     def serial_port(self) -> str:
         if self.board is None:
-            from app_layer.drivers.board_sim import open_board
+            from sim.board_sim import open_board
             from schemas.config.site import load_site
             from sim.bed_plant import BedPlant
 

@@ -82,8 +82,7 @@ def test_detector_config_device_and_factory(models):
         DetectorConfig(backend="onnx")
     site = load_site(SITE)
     cam = site.node("isn1").camera("isn1/left")
-    det = make_detector(DetectorConfig(backend="onnx", model_path=onnx, input_size=320, threads=1), cam,
-                        site.perception.sim_noise)
+    det = make_detector(DetectorConfig(backend="onnx", model_path=onnx, input_size=320, threads=1), cam)
     assert isinstance(det, OnnxPoseDetector) and det.camera_id == "isn1/left"
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="no CUDA"):

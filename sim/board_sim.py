@@ -3,7 +3,7 @@
 It runs the bed plant (`sim.bed_plant.BedPlant`) behind a pseudo-terminal,
 so the bridge's serial path can be exercised end to end without hardware:
 
-    python -m app_layer.drivers.board_sim            # prints the pty path, e.g. /dev/pts/7
+    python -m sim.board_sim            # prints the pty path, e.g. /dev/pts/7
     sapcope bridge --site deploy/site.toml --set bridge.driver=serial --set bridge.serial_port=/dev/pts/7
 
 Behaviour of the firmware it imitates (see the protocol in `serial_driver`):
@@ -22,10 +22,14 @@ import select
 import signal
 import threading
 import time
+import tty
 
 import numpy as np
 
 from app_layer.drivers import serial_driver as sd
+from schemas.config.planning import RobotConfig
+from schemas.config.site import load_site
+from sim.bed_plant import BedPlant
 
 BOARD_WATCHDOG_S = 0.5
 
@@ -113,8 +117,6 @@ class BoardSim(threading.Thread):
 
 def open_board(plant) -> tuple[BoardSim, str, int, int]:
     """Start a BoardSim on a new pty; returns (board, slave path, master fd, slave fd)."""
-    import tty
-
     master, slave = os.openpty()
     tty.setraw(slave)
     board = BoardSim(master, plant)
@@ -123,19 +125,14 @@ def open_board(plant) -> tuple[BoardSim, str, int, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m app_layer.drivers.board_sim",
+    p = argparse.ArgumentParser(prog="python -m sim.board_sim",
                                 description="Simulated bed actuator board on a pseudo-terminal (serial protocol v1).")
     p.add_argument("--site", default=None, help="site TOML for the robot geometry (default: paper values)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pose", default="1.5,0,0", help="start pose X,Y,PSI")
     args = p.parse_args(argv)
-    from schemas.config.planning import RobotConfig
-    from sim.bed_plant import BedPlant
-
     robot = RobotConfig()
     if args.site:
-        from schemas.config.site import load_site
-
         robot = load_site(args.site).robot
     pose = [float(v) for v in args.pose.split(",")]
     board, path, master, slave = open_board(BedPlant(robot, seed=args.seed, pose=pose))
