@@ -126,6 +126,6 @@ def loaded_modules(module: str, args: list[str]) -> tuple[set[str], str]:
 @pytest.mark.parametrize("name,kind,module,args", ENTRIES, ids=[e[0] for e in ENTRIES])
 def test_a_real_mode_process_start_loads_no_simulator_and_no_benchmark(real_site, name, kind, module, args):
     modules, err = loaded_modules(module, [*args, *real_site])
-    assert set(STARTED[kind]) <= modules, (name, sorted(set(STARTED[kind]) - modules), err[-2000:])
     forbidden = sorted(m for m in modules if m.split(".")[0] in ("sim", "bench"))
     assert not forbidden, f"{name} loaded {forbidden}"
+    assert set(STARTED[kind]) <= modules, (name, sorted(set(STARTED[kind]) - modules), err[-2000:])
