@@ -84,7 +84,7 @@ def _import(args) -> int:
 def _extrinsics(args) -> int:
     from edge_node.calibration.extrinsics import overlay, read_markers, solve_extrinsics
     from schemas.config import load_site
-    from sim.lidar import hallway_rects
+    from schemas.geometry import HallwayGeometry
 
     site = load_site(args.site)
     node_id = args.camera.split("/")[0]
@@ -98,7 +98,7 @@ def _extrinsics(args) -> int:
           f"{res.floor_rms_m * 100:.1f} cm, max {res.floor_residual_m.max() * 100:.1f} cm", file=sys.stderr)
     if args.overlay:
         text = f"{args.camera}: floor RMS {res.floor_rms_m * 100:.1f} cm, {len(res.marker_ids)} markers"
-        cv2.imwrite(args.overlay, overlay(image, cam.K(), cam.dist(), res.R, res.t, hallway_rects(site.hallway),
+        cv2.imwrite(args.overlay, overlay(image, cam.K(), cam.dist(), res.R, res.t, HallwayGeometry.from_config(site.hallway).rects,
                                           markers, text))
         print(f"overlay written to {args.overlay}", file=sys.stderr)
     _write(args, {"position": [round(float(v), 4) for v in res.position], "yaw_deg": round(res.yaw_deg, 3),
