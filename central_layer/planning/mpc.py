@@ -410,7 +410,7 @@ class SocialMPC:
         self._state_q(qp)[:] -= 2.0 * self.cfg.prox_weight * nom.xs
 
     def _field_cost(self, qp: QPData, nom: Nominal, hp: np.ndarray) -> None:
-        """J1 convexified (ps_field.convexified_cost on the footprint border points): P_x += H,
+        """J1 convexified (Gauss-Newton, `qp_kernel.field_gauss_newton` on the footprint border points): P_x += H,
         q_x += g - H xbar. Humans whose field stays below 1 / FIELD_NEGLIGIBLE_RATIO on the footprint
         over the whole horizon (beyond field_cutoff) add nothing."""
         g_ps, H_ps = np.empty((self.Np, 3)), np.empty((self.Np, 3, 3))
@@ -599,44 +599,3 @@ def _field_kernel_args(field) -> tuple[int, np.ndarray]:
     if isinstance(field, SymmetricField):
         return qp_kernel.FIELD_SYMMETRIC, np.array([field.sigma, 0.0, 0.0], float)
     raise TypeError(f"unsupported human field {type(field).__name__}: expected PersonalSpaceField or SymmetricField")
-
-
-def human_clearance_rows_reference(xs, hp, half_length, half_width, need, Hc):
-    """Numpy reference of `qp_kernel.human_clearance_rows`: (vals ``(K, Hc, 3)``, ub ``(K, Hc)``).
-
-    -grad d . x - e_k <= -need + dbar - grad d . xbar  for the nearest Hc humans per step.
-    d = signed distance rectangle border -> human centre; in the body frame b = R^T (h - p),
-    outside: d = |b - clamp(b)|, n_b = (b - clamp(b)) / d; inside: d = max(|b_x| - a, |b_y| - w/2)
-    along that face's normal. grad_p d = -R n_b, d d/d psi = n_b . (b_y, -b_x).
-    xs ``(K, 3)``, hp ``(K, H, 3)``.
-    """
-    ha, hw = half_length, half_width
-    c, s = np.cos(xs[:, 2]), np.sin(xs[:, 2])
-    d0 = hp[..., :2] - xs[:, None, 0:2]                                    # (K,H,2)
-    dist0 = np.linalg.norm(d0, axis=-1)
-    order = np.argsort(dist0, axis=1)[:, :Hc]
-    hsel = np.take_along_axis(d0, order[..., None], axis=1)               # (K,h,2)
-    cN, sN = c[:, None], s[:, None]
-    bx = cN * hsel[..., 0] + sN * hsel[..., 1]
-    by = -sN * hsel[..., 0] + cN * hsel[..., 1]
-    cx, cy = np.clip(bx, -ha, ha), np.clip(by, -hw, hw)
-    dx, dy = bx - cx, by - cy
-    out = np.hypot(dx, dy)
-    inside = out < 1e-9
-    ex, ey = np.abs(bx) - ha, np.abs(by) - hw
-    fx = ex > ey
-    nbx = np.where(inside, np.where(fx, np.sign(bx + 1e-12), 0.0), dx / np.maximum(out, 1e-9))
-    nby = np.where(inside, np.where(fx, 0.0, np.sign(by + 1e-12)), dy / np.maximum(out, 1e-9))
-    dbar = np.where(inside, np.maximum(ex, ey), out)
-    gX = -(cN * nbx - sN * nby)
-    gY = -(sN * nbx + cN * nby)
-    gP = nbx * by - nby * bx
-    grad = np.stack([gX, gY, gP], -1)                                      # (K,h,3)
-    rhs = -need + dbar - np.einsum("khi,ki->kh", grad, xs)
-    rhs = np.where(dbar < HUMAN_ACTIVE_RANGE_M, rhs, INF)
-    K, h = xs.shape[0], hsel.shape[1]
-    vals = np.zeros((K, Hc, 3))
-    vals[:, :h] = -grad
-    ub = np.full((K, Hc), INF)
-    ub[:, :h] = rhs
-    return vals, ub
