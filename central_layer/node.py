@@ -38,12 +38,14 @@ from central_layer.delay_compensation import robot_pose_at
 from central_layer.perception_node import PerceptionLoop
 from central_layer.planning.planner import Planner
 from central_layer.tracker import TrackSet
+from central_layer.warmup import warm_central
 from schemas import keys
 from schemas.bus import Bus, HealthReporter
 from schemas.messages import Header, NodeDetections, PlanCommand, RobotState, Tracks
 from schemas.shell.sd_notify import notifier
 from schemas.shell.signals import stop_event
 from schemas.shell.site_args import add_site_arguments, site_from_args
+from schemas.shell.startup import freeze_startup_objects
 from schemas.signing import KeyFileError, Signer
 
 log = logging.getLogger("sapcope.central")
@@ -73,8 +75,6 @@ def _planner_or_none(site) -> Planner | None:
 def run(site, *, mode: str | None = None, duration_s: float | None = None, stop: threading.Event | None = None,
         plan: bool = True) -> int:
     """The process loop (see module docstring). Returns the exit code."""
-    from sapcope.warmup import freeze_startup_objects, warm_central
-
     stop = stop or threading.Event()
     signer = None
     if site.central.command_key is not None:
