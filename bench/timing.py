@@ -12,10 +12,10 @@ measured in the same run where one exists.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from bench.common import print_rows, write_json
-from sapcope.cli import import_command
 
 SOURCES: dict[str, str] = {
     "edge": "bench.timing_edge",
@@ -34,9 +34,7 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     rows: list[dict] = []
     for name in args.only or list(SOURCES):
-        module = import_command(SOURCES[name], f"timing: {name} rows")
-        if module is None:
-            continue
+        module = importlib.import_module(SOURCES[name])  # one source's modules only: --only keeps the others unloaded
         print(f"timing: measuring {name} ...", file=sys.stderr, flush=True)
         rows.extend(module.rows(quick=args.quick))
     write_json("timing", rows, args.json)

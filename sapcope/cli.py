@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("edge_node.calibration.cli",
                   "Calibrate a ceiling camera: intrinsics (ChArUco), import OpenCV/ROS YAML, extrinsics (floor markers)."),
     "config": ("sapcope.config_cmd", "Validate a site config and print a summary (`sapcope config check FILE`)."),
-    "bench": ("bench.cli", "Run a benchmark: codec, perception, timing, delay, planner."),
+    "bench": ("sapcope.bench_cli", "Run a benchmark: codec, perception, timing, delay, planner."),
     "record": ("recorder.record", "Record the bus into an MCAP file (every message as it travelled, plus Foxglove channels)."),
     "replay": ("recorder.replay", "Publish an MCAP recording on the bus again (recorded spacing, stamps rebased)."),
     "view": ("recorder.view", "Serve the live bus to Foxglove over a WebSocket (tracks, bed, plan, field, coverage)."),

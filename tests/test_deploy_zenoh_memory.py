@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import pytest
 
-from bench.zenoh_memory import run
+from sapcope.bench_zenoh_memory import run
 
 pytestmark = pytest.mark.integration
 BOUND_MB = 20.0

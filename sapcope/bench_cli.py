@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 
 BENCHES: dict[str, tuple[str, str]] = {
-    "codec": ("bench.codec", "encode+decode+validate cost and bus vs raw Zenoh latency (issue: foundation)"),
+    "codec": ("sapcope.bench_codec", "encode+decode+validate cost and bus vs raw Zenoh latency (issue: foundation)"),
     "perception": ("bench.perception", "pose accuracy table on the simulated hallway (paper's pose table)"),
     "timing": ("bench.timing", "compute time of pose MLE, edge frame, fusion+tracking, MPC step"),
     "delay": ("bench.delay", "tracking quality under network delay, baseline vs delay-aware"),
@@ -19,7 +19,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "planner": ("bench.planner", "the paper's planning table: SFM, MPC+PF and the proposed MPC"),
     "crowd": ("bench.crowd", "the planner among people who do not yield: recorded crowd windows, blind sim replays"),
     "pareto": ("bench.pareto", "clearance vs travel time of the proposed MPC and MPC+PF over their field weight"),
-    "zenoh_memory": ("bench.zenoh_memory", "router and central-layer RSS over 50 reconnecting publishers"),
+    "zenoh_memory": ("sapcope.bench_zenoh_memory", "router and central-layer RSS over 50 reconnecting publishers"),
 }
 
 
