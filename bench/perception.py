@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from edge_node.pipeline import EdgePipeline, NodeFrame
+from edge_node.pipeline import EdgeFrame, EdgePipeline
 from edge_node.pose.yaw import torso_yaw
 from schemas.config import load_site
 from schemas.config.site import SiteConfig
@@ -72,7 +72,7 @@ class BenchData:
     """Everything the bench produced, for scoring and for the CL's cooperative rows.
 
     t (T,) frame times, truth_xy (T, P, 2), truth_yaw (T, P), present (T, P) bool,
-    nodes: node ids, frames[method][node_id] = list of NodeFrame (length T) for
+    nodes: node ids, frames[method][node_id] = list of EdgeFrame (length T) for
     method in ("cam_only", "cam_lidar"); site: the SiteConfig used.
     """
 
@@ -81,7 +81,7 @@ class BenchData:
     truth_yaw: np.ndarray
     present: np.ndarray
     nodes: list[str]
-    frames: dict[str, dict[str, list[NodeFrame]]]
+    frames: dict[str, dict[str, list[EdgeFrame]]]
     site: SiteConfig
     scenario: list[str] = field(default_factory=list)  # scenario name per frame
 

@@ -24,7 +24,9 @@ NS = 1e-9
 
 @dataclass(frozen=True)
 class NodeFrame:
-    """One frame of one node. P persons, V person-views, R robots.
+    """One frame of one node as the central layer sees it (built from a received NodeDetections,
+    or in the benches from the edge pipeline's `edge_node.pipeline.EdgeFrame`). P persons,
+    V person-views, R robots.
 
     stamp: capture time on the node's clock (s); arrival: receipt time on the CL clock (s).
     pose (P, 3) [x, y, yaw], pose_cov (P, 3, 3), score (P,),
@@ -95,7 +97,7 @@ class NodeFrame:
 
     @classmethod
     def from_fields(cls, f, stamp: float, arrival: float) -> "NodeFrame":
-        """Build from an object with the PLAN.md columnar field names (e.g. `edge_node.pipeline.NodeFrame`):
+        """Build from an object with the PLAN.md columnar field names (e.g. `edge_node.pipeline.EdgeFrame`):
         position, position_cov, yaw, yaw_var, score, view_person, view_*, lidar_*, joints, joints_valid,
         stature_m, robot_position, robot_position_cov, robot_yaw, robot_yaw_var."""
         P = int(np.shape(f.position)[0])

@@ -27,13 +27,13 @@ import time
 
 import numpy as np
 
-from edge_node.pipeline import EdgePipeline, NodeFrame
+from edge_node.pipeline import EdgeFrame, EdgePipeline
 
 log = logging.getLogger(__name__)
 
 
-def to_message(frame: NodeFrame, capture_ns: int):
-    """NodeFrame -> schemas.messages.NodeDetections (header capture stamp = oldest camera frame)."""
+def to_message(frame: EdgeFrame, capture_ns: int):
+    """EdgeFrame -> schemas.messages.NodeDetections (header capture stamp = oldest camera frame)."""
     from schemas.messages import Header, NodeDetections
 
     p = frame.n_persons
