@@ -41,7 +41,20 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 
+# a new tracklet's velocity variance (m^2/s^2) and yaw-rate variance (rad^2/s^2): about 1 m/s and
+# 1 rad/s, a walking person's scale, until measurements say more
+_NEW_VELOCITY_VAR = 1.0
+_NEW_YAW_RATE_VAR = 1.0
+# the velocity's direction is used as a yaw measurement only from this many measurements on
+# (the first two give no velocity of their own)
+_MIN_HITS_HEADING = 3
+# assignment cost of a (person, tracklet) pair outside the gate: above any gated cost
+_FORBIDDEN_COST = 1e6
+
+
 def _wrap(a):
+    """Angles to (-pi, pi] through the unit circle. Not `schemas.geometry.wrap_angle` (the modulo
+    form): equal to ~1e-16, not bitwise, and the yaw figures were measured with this one."""
     return np.angle(np.exp(1j * np.asarray(a, dtype=float)))
 
 
@@ -104,56 +117,17 @@ class YawFilter:
         self.tracks = [tr for tr in self.tracks if t - tr.seen <= self.max_age_s]
         for tr in self.tracks:
             self._predict(tr, t)
-        assign = np.full(p, -1)
-        if self.tracks and p:
-            pred = np.array([tr.x[:2] for tr in self.tracks])
-            D = np.linalg.norm(position[:, None] - pred[None], axis=-1)
-            # cost = distance + assoc_yaw_m (1 - cos(yaw - track yaw)) / 2: two people passing
-            # within a few cm of each other keep their tracklets (their yaws differ)
-            ty = np.array([tr.y[0] for tr in self.tracks])
-            C = D + self.assoc_yaw_m * 0.5 * (1.0 - np.cos(np.asarray(yaw, float)[:, None] - ty[None]))
-            r, c = linear_sum_assignment(np.where(D <= self.gate_m, C, 1e6))
-            ok = D[r, c] <= self.gate_m
-            assign[r[ok]] = c[ok]
+        assign = self._associate(position, yaw)
         out_yaw = np.array(yaw, dtype=float)
         out_var = np.array(yaw_var, dtype=float)
         new_tracks = []
-        R = np.eye(2) * self.pos_sigma_m**2
         for i in range(p):
             rz = max(float(yaw_var[i]), self.min_yaw_var)
             if assign[i] < 0:
-                tr = _Track(t, np.r_[position[i], 0.0, 0.0], np.diag([R[0, 0], R[1, 1], 1.0, 1.0]),
-                            np.array([float(yaw[i]), 0.0]), np.diag([rz, 1.0]), seen=t)
-                new_tracks.append(tr)
+                new_tracks.append(self._new_track(t, position[i], float(yaw[i]), rz))
                 continue
             tr = self.tracks[assign[i]]
-            Hm = np.zeros((2, 4))
-            Hm[0, 0] = Hm[1, 1] = 1.0
-            S = Hm @ tr.P @ Hm.T + R
-            K = tr.P @ Hm.T @ np.linalg.inv(S)
-            tr.x = tr.x + K @ (position[i] - tr.x[:2])
-            tr.P = (np.eye(4) - K @ Hm) @ tr.P
-            tr.hits += 1
-            tr.seen = t
-            z = float(yaw[i])
-            if abs(_wrap(z - tr.y[0])) > self.flip_gate:
-                tr.flips += 1
-                # a young tracklet (born on its first torso yaw, 2 % of which are flipped) turns sooner
-                if tr.flips >= (self.flip_confirm - 1 if tr.hits <= self.flip_confirm + 1 else self.flip_confirm):
-                    tr.y[0] = _wrap(tr.y[0] + np.pi)
-                    tr.y[1] = 0.0
-                    tr.flips = 0
-                else:  # this view is flipped
-                    z = float(_wrap(z + np.pi))
-            else:
-                tr.flips = 0
-            self._yaw_update(tr, z, rz)
-            v = tr.x[2:]
-            speed = float(np.hypot(*v))
-            heading = float(np.arctan2(v[1], v[0]))
-            if tr.hits >= 3 and speed >= self.min_speed and abs(_wrap(heading - tr.y[0])) <= self.facing_gate:
-                sv2 = float(np.trace(tr.P[2:, 2:])) / 2
-                self._yaw_update(tr, heading, sv2 / speed**2 + self.facing_var)
+            self._measure(tr, t, position[i], float(yaw[i]), rz)
             out_yaw[i] = tr.y[0]
             out_var[i] = tr.Py[0, 0]
             new_tracks.append(tr)
@@ -163,3 +137,61 @@ class YawFilter:
         new_tracks += [tr for k, tr in enumerate(self.tracks) if k not in kept]
         self.tracks = new_tracks
         return out_yaw, out_var
+
+    def _associate(self, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """position (P, 2), yaw (P,) -> the predicted tracklet of each (P,), -1 for none within `gate_m`.
+
+        cost = distance + assoc_yaw_m (1 - cos(yaw - track yaw)) / 2: two people passing
+        within a few cm of each other keep their tracklets (their yaws differ)."""
+        p = position.shape[0]
+        assign = np.full(p, -1)
+        if self.tracks and p:
+            pred = np.array([tr.x[:2] for tr in self.tracks])
+            D = np.linalg.norm(position[:, None] - pred[None], axis=-1)
+            ty = np.array([tr.y[0] for tr in self.tracks])
+            C = D + self.assoc_yaw_m * 0.5 * (1.0 - np.cos(np.asarray(yaw, float)[:, None] - ty[None]))
+            r, c = linear_sum_assignment(np.where(D <= self.gate_m, C, _FORBIDDEN_COST))
+            ok = D[r, c] <= self.gate_m
+            assign[r[ok]] = c[ok]
+        return assign
+
+    def _new_track(self, t: float, position: np.ndarray, yaw: float, rz: float) -> _Track:
+        """A tracklet born at time t on one measurement: at rest, its yaw the torso yaw (variance rz)."""
+        r = self.pos_sigma_m**2
+        return _Track(t, np.r_[position, 0.0, 0.0], np.diag([r, r, _NEW_VELOCITY_VAR, _NEW_VELOCITY_VAR]),
+                      np.array([yaw, 0.0]), np.diag([rz, _NEW_YAW_RATE_VAR]), seen=t)
+
+    def _measure(self, tr: _Track, t: float, position: np.ndarray, z: float, rz: float) -> None:
+        """Update tracklet tr (predicted to t) with one person's position (2,) and torso yaw z (variance rz),
+        then with its walking direction (module docstring)."""
+        R = np.eye(2) * self.pos_sigma_m**2
+        Hm = np.zeros((2, 4))
+        Hm[0, 0] = Hm[1, 1] = 1.0
+        S = Hm @ tr.P @ Hm.T + R
+        K = tr.P @ Hm.T @ np.linalg.inv(S)
+        tr.x = tr.x + K @ (position - tr.x[:2])
+        tr.P = (np.eye(4) - K @ Hm) @ tr.P
+        tr.hits += 1
+        tr.seen = t
+        self._yaw_update(tr, self._unflip(tr, z), rz)
+        v = tr.x[2:]
+        speed = float(np.hypot(*v))
+        heading = float(np.arctan2(v[1], v[0]))
+        if tr.hits >= _MIN_HITS_HEADING and speed >= self.min_speed and abs(_wrap(heading - tr.y[0])) <= self.facing_gate:
+            sv2 = float(np.trace(tr.P[2:, 2:])) / 2
+            self._yaw_update(tr, heading, sv2 / speed**2 + self.facing_var)
+
+    def _unflip(self, tr: _Track, z: float) -> float:
+        """The torso yaw z to apply to tr: z + pi for a view that looks front/back flipped, or z
+        after turning the tracklet by pi when `flip_confirm` such views came in a row."""
+        if abs(_wrap(z - tr.y[0])) <= self.flip_gate:
+            tr.flips = 0
+            return z
+        tr.flips += 1
+        # a young tracklet (born on its first torso yaw, 2 % of which are flipped) turns sooner
+        if tr.flips >= (self.flip_confirm - 1 if tr.hits <= self.flip_confirm + 1 else self.flip_confirm):
+            tr.y[0] = _wrap(tr.y[0] + np.pi)
+            tr.y[1] = 0.0
+            tr.flips = 0
+            return z
+        return float(_wrap(z + np.pi))  # this view is flipped
