@@ -60,7 +60,7 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from edge_node.pose import mle_kernel as _kernel
 from edge_node.pose import start_kernel as _start_kernel
-from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates
+from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates, template_pose
 from schemas.skeleton import BONES, L_HIP, L_SHOULDER, R_HIP, R_SHOULDER
 
 NJ = 17
@@ -829,29 +829,40 @@ def initial_pose(
     if p == 0:
         return np.zeros((0, NJ, 3))
     cen = person_centers(q)
-    v = view_mean.shape[0]
+    wsum, st = _start_stature(view_mean, view_cov, view_valid, view_person, cen, stature, stature_prior)
+    obs = q.observed
+    m, Ainv = _fused_means(q)
+    bl = st[:, None] * BONE_RATIO[None]
+    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2  # (P, B)
+    lv = np.zeros((p, NJ), bool) if lidar_mean is None else np.asarray(lidar_valid, dtype=bool) & ~(wsum > 0)
+    lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
+    d = ray_axis(view_cov) if view_mean.shape[0] else np.zeros((0, NJ, 3))  # (V, 17, 3)
+    args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
+    return _best_candidate_reference(*args) if method == "numpy" else _best_candidate_compiled(*args)
+
+
+def _start_stature(view_mean, view_cov, view_valid, view_person, cen, stature, stature_prior):
+    """Step 1 of `initial_pose`: the valid views per joint wsum (P, 17) and the statures (P,), given
+    or estimated from the head and shoulders of the views' column start at the centres cen (P, 2)."""
+    p, v = cen.shape[0], view_mean.shape[0]
     onehot = np.zeros((p, v))
     onehot[view_person, np.arange(v)] = 1.0
     wv = view_valid.astype(float)
     wsum = onehot @ wv  # (P, 17)
-    seen = wsum > 0
-    if stature is None:
-        col = column_points(view_mean, view_cov, view_valid, cen[view_person]) if v else view_mean
-        pts = np.einsum("pv,vjk->pjk", onehot, col * wv[..., None]) / np.maximum(wsum, 1e-300)[..., None]
-        st, _ = stature_from_points(pts, seen, stature_prior)
-    else:
-        st = np.broadcast_to(np.asarray(stature, dtype=float), (p,)).astype(float)
+    if stature is not None:
+        return wsum, np.broadcast_to(np.asarray(stature, dtype=float), (p,)).astype(float)
+    col = column_points(view_mean, view_cov, view_valid, cen[view_person]) if v else view_mean
+    pts = np.einsum("pv,vjk->pjk", onehot, col * wv[..., None]) / np.maximum(wsum, 1e-300)[..., None]
+    st, _ = stature_from_points(pts, wsum > 0, stature_prior)
+    return wsum, st
+
+
+def _fused_means(q: QuadraticData) -> tuple[np.ndarray, np.ndarray]:
+    """The information-fused joint means m = A^-1 b (P, 17, 3) and A^-1 (P, 17, 3, 3) (identity
+    where a joint is unobserved, m there 0)."""
     obs = q.observed
-    A = np.where(obs[..., None, None], q.A, _EYE3)
-    Ainv = _inv3(A)
-    m = np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0]  # fused means (P, 17, 3)
-    bl = st[:, None] * BONE_RATIO[None]
-    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2  # (P, B)
-    lv = np.zeros((p, NJ), bool) if lidar_mean is None else np.asarray(lidar_valid, dtype=bool) & ~seen
-    lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
-    d = ray_axis(view_cov) if v else np.zeros((0, NJ, 3))  # (V, 17, 3)
-    args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
-    return _best_candidate_reference(*args) if method == "numpy" else _best_candidate_compiled(*args)
+    Ainv = _inv3(np.where(obs[..., None, None], q.A, _EYE3))
+    return np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0], Ainv
 
 
 _TEMPLATES = np.ascontiguousarray(stride_templates())  # start body shapes (G, 17, 3), units of stature
@@ -928,8 +939,6 @@ def warmup() -> None:
     """Run one small synthetic person through `initial_pose` and `refine_poses`, so that every
     compiled kernel is loaded from numba's cache (or compiled) before the first real frame.
     For process start (the shells call it); the result is discarded."""
-    from edge_node.pose.anthropometry import template_pose
-
     joints = template_pose(np.array([1.75]), np.zeros((1, 2)), np.zeros(1))  # (1, 17, 3)
     cov = np.broadcast_to(np.diag([0.3, 0.03, 0.03]) ** 2, (1, NJ, 3, 3)).copy()
     valid = np.ones((1, NJ), bool)
