@@ -51,10 +51,35 @@ def elimination_structure(bones, n_joints: int) -> dict[str, np.ndarray]:
     for a, b in bones:
         adj[a].add(b)
         adj[b].add(a)
-    # connected components, in order of their lowest joint
-    comp = [-1] * n_joints
+    order, comp_ptr, g = _elimination_order(adj)
+    pos_of = np.empty(n_joints, np.int64)
+    pos_of[np.array(order)] = np.arange(n_joints)
+    # filled graph in positions: the later neighbours of each position
+    later = [sorted(int(pos_of[k]) for k in g[order[c]] if pos_of[k] > c) for c in range(n_joints)]
+    col_ptr, ent_row, ent_of = [0], [], {}
+    for c in range(n_joints):
+        for r in later[c]:
+            ent_of[(r, c)] = len(ent_row)
+            ent_row.append(r)
+        col_ptr.append(len(ent_row))
+    upd_ptr, upd_a, upd_b, upd_t = _update_lists(col_ptr, ent_row, ent_of)
+    bone_ent = []
+    for a, b in bones:
+        pa, pb = int(pos_of[a]), int(pos_of[b])
+        bone_ent.append(ent_of[(max(pa, pb), min(pa, pb))])
+    i64 = lambda v: np.asarray(v, dtype=np.int64)  # noqa: E731
+    return dict(joint_at=i64(order), pos_of=pos_of, comp_ptr=i64(comp_ptr), col_ptr=i64(col_ptr),
+                ent_row=i64(ent_row), upd_ptr=i64(upd_ptr), upd_a=i64(upd_a), upd_b=i64(upd_b),
+                upd_t=i64(upd_t), bone_ent=i64(bone_ent))
+
+
+def _components(adj: list[set]) -> tuple[list[int], int]:
+    """Connected components of the graph adj (n neighbour sets) -> (component of each node, count),
+    numbered in order of their lowest node."""
+    n = len(adj)
+    comp = [-1] * n
     ncomp = 0
-    for s in range(n_joints):
+    for s in range(n):
         if comp[s] >= 0:
             continue
         stack = [s]
@@ -66,10 +91,17 @@ def elimination_structure(bones, n_joints: int) -> dict[str, np.ndarray]:
                     comp[k] = ncomp
                     stack.append(k)
         ncomp += 1
+    return comp, ncomp
+
+
+def _elimination_order(adj: list[set]) -> tuple[list[int], list[int], list[set]]:
+    """Minimum-degree elimination order (ties: lowest node) component by component -> (order (n,),
+    component position ranges (C + 1,), the filled graph)."""
+    comp, ncomp = _components(adj)
     order, comp_ptr = [], [0]
     g = [set(a) for a in adj]
     for c in range(ncomp):
-        left = {j for j in range(n_joints) if comp[j] == c}
+        left = {j for j in range(len(adj)) if comp[j] == c}
         while left:
             j = min(left, key=lambda v: (len(g[v] & left), v))
             nb = g[j] & left
@@ -78,18 +110,14 @@ def elimination_structure(bones, n_joints: int) -> dict[str, np.ndarray]:
             left.remove(j)
             order.append(j)
         comp_ptr.append(len(order))
-    pos_of = np.empty(n_joints, np.int64)
-    pos_of[np.array(order)] = np.arange(n_joints)
-    # filled graph in positions: the later neighbours of each position
-    later = [sorted(int(pos_of[k]) for k in g[order[c]] if pos_of[k] > c) for c in range(n_joints)]
-    col_ptr, ent_row, ent_of = [0], [], {}
-    for c in range(n_joints):
-        for r in later[c]:
-            ent_of[(r, c)] = len(ent_row)
-            ent_row.append(r)
-        col_ptr.append(len(ent_row))
+    return order, comp_ptr, g
+
+
+def _update_lists(col_ptr: list[int], ent_row: list[int], ent_of: dict) -> tuple[list, list, list, list]:
+    """The rank-3 updates after each column (see `elimination_structure`): upd_ptr (n + 1,),
+    upd_a, upd_b, upd_t (U,)."""
     upd_ptr, upd_a, upd_b, upd_t = [0], [], [], []
-    for c in range(n_joints):
+    for c in range(len(col_ptr) - 1):
         ents = list(range(col_ptr[c], col_ptr[c + 1]))
         for ea in ents:
             for eb in ents:
@@ -100,14 +128,7 @@ def elimination_structure(bones, n_joints: int) -> dict[str, np.ndarray]:
                 upd_b.append(eb)
                 upd_t.append(-1 if ea == eb else ent_of[(ra, rb)])
         upd_ptr.append(len(upd_a))
-    bone_ent = []
-    for a, b in bones:
-        pa, pb = int(pos_of[a]), int(pos_of[b])
-        bone_ent.append(ent_of[(max(pa, pb), min(pa, pb))])
-    i64 = lambda v: np.asarray(v, dtype=np.int64)  # noqa: E731
-    return dict(joint_at=i64(order), pos_of=pos_of, comp_ptr=i64(comp_ptr), col_ptr=i64(col_ptr),
-                ent_row=i64(ent_row), upd_ptr=i64(upd_ptr), upd_a=i64(upd_a), upd_b=i64(upd_b),
-                upd_t=i64(upd_t), bone_ent=i64(bone_ent))
+    return upd_ptr, upd_a, upd_b, upd_t
 
 
 # ----------------------------------------------------------------------------------------------
