@@ -57,7 +57,7 @@ from edge_node.pose.mle import (
     refine_poses,
     stature_from_points,
 )
-from edge_node.pose.yaw import torso_yaw
+from edge_node.pose.yaw import UNKNOWN_YAW_VAR, torso_yaw
 from edge_node.pose.yaw_filter import YawFilter
 from edge_node.robots import robot_from_box, yaw_from_points
 from schemas.config.perception import PerceptionConfig
@@ -93,8 +93,7 @@ _ROBOT_MERGE_M = 1.5
 # LiDAR points within this radius of a robot's position (and owned by no person) give its yaw (m):
 # a little over half the bed's diagonal
 _ROBOT_POINTS_RADIUS_M = 1.6
-# yaw and variance of a robot without LiDAR points: unknown (the variance of a uniform yaw, rad^2)
-_UNKNOWN_YAW, _UNKNOWN_YAW_VAR = 0.0, float(np.pi**2)
+_UNKNOWN_YAW = 0.0  # yaw of a robot without LiDAR points (rad), with variance UNKNOWN_YAW_VAR
 # the EdgeFrame fields that are not in a NodeDetections message
 _FRAME_EXTRAS = ("person_truth_id", "ground_plane_xy", "yaw_frame", "yaw_var_frame")
 
@@ -516,7 +515,7 @@ class EdgePipeline:
                 near = (np.linalg.norm(lidar_points[:, :2] - rp, axis=1) < _ROBOT_POINTS_RADIUS_M) & (point_person < 0)
                 y, yv = yaw_from_points(lidar_points[near])
             else:
-                y, yv = _UNKNOWN_YAW, _UNKNOWN_YAW_VAR
+                y, yv = _UNKNOWN_YAW, UNKNOWN_YAW_VAR
             yaws.append(y)
             yvars.append(yv)
         return _Robots(np.array(out_p), np.array(out_c), np.array(yaws), np.array(yvars))

@@ -61,9 +61,12 @@ from scipy.linalg.lapack import dposv as _dposv
 from edge_node.pose import mle_kernel as _kernel
 from edge_node.pose import start_kernel as _start_kernel
 from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates, template_pose
-from schemas.skeleton import BONES, L_HIP, L_SHOULDER, R_HIP, R_SHOULDER
+from schemas.skeleton import (
+    BONES, L_ANKLE, L_EAR, L_EYE, L_HIP, L_KNEE, L_SHOULDER, NOSE, NUM_JOINTS, R_ANKLE, R_EAR, R_EYE, R_HIP, R_KNEE,
+    R_SHOULDER,
+)
 
-NJ = 17
+NJ = NUM_JOINTS
 NB = len(BONES)
 _IA = np.array([a for a, _ in BONES])
 _IB = np.array([b for _, b in BONES])
@@ -676,9 +679,16 @@ def least_squares_residuals(prob_args: dict):
 # Start strategy
 # ----------------------------------------------------------------------------------------------
 
-_CENTER_JOINTS = np.array([L_SHOULDER, R_SHOULDER, L_HIP, R_HIP, 13, 14, 15, 16])
+_CENTER_JOINTS = np.array([L_SHOULDER, R_SHOULDER, L_HIP, R_HIP, L_KNEE, R_KNEE, L_ANKLE, R_ANKLE])
 _CENTER_JOINTS64 = _CENTER_JOINTS.astype(np.int64)
-_HEAD_SHOULDER = np.array([0, 1, 2, 3, 4, 5, 6])
+_HEAD_SHOULDER = np.array([NOSE, L_EYE, R_EYE, L_EAR, R_EAR, L_SHOULDER, R_SHOULDER])
+# the column start slides a joint along its (unit) ray by at most this far (m): a wrong centre
+# (a merged or missed view) moves the joints a bounded distance, not to the horizon
+_MAX_COLUMN_SLIDE = 3.0
+_RAY_XY_GUARD = 1e-6  # |d_xy|^2 floor of a near-vertical ray (a camera looking straight down)
+# statures estimated from head and shoulder heights are clipped to this range (m): beyond the
+# simulated and the adult population's range (1.45-2.05 m) a height is a detection error
+_STATURE_RANGE_M = (1.4, 2.1)
 
 
 def ray_axis(cov: np.ndarray) -> np.ndarray:
@@ -695,9 +705,9 @@ def column_points(view_mean, view_cov, view_valid, center) -> np.ndarray:
     tau = -((mu_xy - c) . d_xy) / |d_xy|^2.  Invalid joints are left as they are."""
     d = ray_axis(view_cov)
     dxy = d[..., :2]
-    den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), 1e-6)
+    den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), _RAY_XY_GUARD)
     tau = -np.einsum("vjk,vjk->vj", view_mean[..., :2] - center[:, None, :], dxy) / den
-    tau = np.clip(tau, -3.0, 3.0)
+    tau = np.clip(tau, -_MAX_COLUMN_SLIDE, _MAX_COLUMN_SLIDE)
     out = view_mean + tau[..., None] * d
     return np.where(view_valid[..., None], out, view_mean)
 
@@ -714,7 +724,7 @@ def stature_from_points(points: np.ndarray, valid: np.ndarray, prior: float) -> 
     hi = np.take_along_axis(zs, np.maximum(cnt // 2, 0)[:, None], 1)[:, 0]
     est = cnt > 0
     med = np.where(est, 0.5 * (np.where(est, lo, 0.0) + np.where(est, hi, 0.0)), prior)
-    return np.where(est, np.clip(med, 1.4, 2.1), prior), est
+    return np.where(est, np.clip(med, *_STATURE_RANGE_M), prior), est
 
 
 def person_centers(q: QuadraticData) -> np.ndarray:
