@@ -85,6 +85,30 @@ def test_association_by_projection_and_constraints_on_the_right_people():
     assert np.all(np.linalg.eigvalsh(cov[valid]) > 0)
 
 
+def test_two_people_in_one_cluster_split_between_them():
+    """Side by side, 40 cm apart, two people are one LiDAR cluster: both match it (the second joins
+    the cluster the first was assigned) and its points go to the nearer person's estimate."""
+    cam = CameraGeometry(CameraConfig(id="isn1/right", resolution=(1280, 720), fx=537.0, fy=537.0, cx=640.0,
+                                      cy=360.0, position=(5.8, 0.0, 3.0), yaw_deg=0.0, pitch_deg=42.0))
+    truth = np.array([[9.0, -0.2], [9.0, 0.2]])
+    frame = _people(truth)
+    scan = SimLidar(LIDAR, RECTS, np.random.default_rng(2)).scan(frame, 0.0)
+    cfg = LidarPerceptionConfig()
+    m = roi_mask(scan.points, RECTS, scan.origin, z_min=cfg.z_min_m, z_max=cfg.z_max_m, margin=cfg.wall_margin_m)
+    pts = scan.points[m]
+    cl = cluster_points(pts, scan.origin, scan.angular_step_rad, base_m=cfg.cluster_base_m,
+                        spacing_factor=cfg.cluster_spacing_factor, min_points=cfg.min_points)
+    assert cl.k == 1
+    px, _ = cam.project(frame.joints)
+    boxes = np.array([[p[:, 0].min() - 10, p[:, 1].min() - 20, p[:, 0].max() + 10, p[:, 1].max() + 10] for p in px])
+    owner = associate_points(pts, cl, [cam], np.array([0, 1]), np.array([0, 0]), boxes, truth + [0.1, 0.0], cfg)
+    for person in range(2):
+        mine = pts[owner == person]
+        assert mine.shape[0] > 20
+        assert np.all(np.sign(mine[:, 1]) == np.sign(truth[person, 1]))  # split at the midline
+    assert np.all(owner[cl.labels >= 0] >= 0)
+
+
 def test_pair_graph_components_equal_single_linkage():
     """The KD-tree + union-find clustering gives exactly scipy's single-linkage partition cut at
     D_ij = 1, with range-scaled spacing too."""
