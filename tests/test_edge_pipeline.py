@@ -2,8 +2,12 @@
 
 import numpy as np
 
+from central_layer.frames import NodeFrame
+from edge_node.node import to_message
 from edge_node.pipeline import EdgePipeline
+from schemas.codec import decode, encode
 from schemas.config import load_site
+from schemas.messages import NodeDetections
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
 from sim.lidar import SimLidar, hallway_rects
@@ -56,3 +60,28 @@ def test_pipeline_survives_a_missing_camera_and_no_people():
     empty = SimFrame(np.zeros((0, 17, 3)), np.zeros(0, np.int64), np.zeros(0))
     out = pipe.process([d.detect(empty, 0.1) for d in dets], lidar.scan(empty, 0.1))
     assert out.n_persons == 0 and out.view_mean.shape == (0, 17, 3)
+
+
+def test_the_central_view_of_an_edge_frame_is_the_same_built_directly_or_over_the_wire():
+    """`EdgeFrame` (the node's result) and `central_layer.frames.NodeFrame` (the CL's view of a
+    received frame) are two stages of one frame: NodeFrame.from_fields(edge frame) equals
+    NodeFrame.from_message(decoded NodeDetections of it), field by field."""
+    site, node, rects, dets, lidar, w = _setup(2)
+    pipe = EdgePipeline(node, site.perception, rects)
+    pos, tan = w.path.at(np.array([4.0]))
+    robot = np.array([pos[0, 0], pos[0, 1], np.arctan2(tan[0, 1], tan[0, 0])])
+    st = w.step(0.1)
+    frame = SimFrame(w.joints(st), np.arange(5), w.body.stature, robot_pose=robot, robot_size=np.array([2.6, 1.0]))
+    out = pipe.process([d.detect(frame, 1.5) for d in dets], lidar.scan(frame, 1.5))
+    assert out.n_persons >= 3 and out.robot_position.shape[0] >= 1
+    capture_ns = int(out.camera_capture_ns.min())
+    msg = decode(encode(to_message(out, capture_ns)), NodeDetections)
+    direct = NodeFrame.from_fields(out, stamp=capture_ns * 1e-9, arrival=2.0)
+    wired = NodeFrame.from_message(msg, arrival=2.0)
+    for name in direct.__dataclass_fields__:
+        a, b = getattr(direct, name), getattr(wired, name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and np.array_equal(a, b), name
+        else:
+            assert a == b, name
+    assert set(out.wire_fields()) & {"person_truth_id", "ground_plane_xy", "yaw_frame", "yaw_var_frame"} == set()
