@@ -142,10 +142,3 @@ def project(points: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ws = np.where(np.abs(w) > 1e-12, w, 1e-12)
     return hom[..., :2] / ws[..., None], w
 
-
-def ray_directions(px: np.ndarray, K: np.ndarray, R_wc: np.ndarray) -> np.ndarray:
-    """Unit viewing rays in the world (..., 3) of undistorted pixels (..., 2)."""
-    hom = np.concatenate([np.asarray(px, dtype=float), np.ones(px.shape[:-1] + (1,))], -1)
-    d = np.linalg.solve(K, hom.reshape(-1, 3).T).T @ R_wc.T
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    return d.reshape(px.shape[:-1] + (3,))

@@ -30,6 +30,15 @@ from schemas.config.sensors import LidarConfig
 
 log = logging.getLogger(__name__)
 
+# socket receive buffer (bytes): 2 MiB, room for many revolutions' packets (1206 bytes each) while
+# the decoding thread is busy, so a slow decode does not drop packets of a scan
+_RCVBUF_BYTES = 1 << 21
+# the receive timeout (s): how long close() may wait for the thread to see the stop flag
+_RECV_TIMEOUT_S = 0.2
+# largest datagram read (bytes): over a Velodyne data packet (1206), a longer one is counted bad
+_MAX_DATAGRAM_BYTES = 2048
+_JOIN_TIMEOUT_S = 1.0  # close() waits this long for the receive thread (s), a few receive timeouts
+
 
 def fresh(scan: LidarScan | None, t_ref: float, max_age_s: float) -> tuple[LidarScan | None, str]:
     """(scan or None, health text): the scan only if |t_ref - stamp| is within the age limit."""
@@ -72,9 +81,9 @@ class VelodyneLiveSource:
         host, port = cfg.live_address()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         self.sock.bind((host, port))
-        self.sock.settimeout(0.2)
+        self.sock.settimeout(_RECV_TIMEOUT_S)
         self._thread = threading.Thread(target=self._run, name="velodyne rx", daemon=True)
         if start:
             self._thread.start()
@@ -90,7 +99,7 @@ class VelodyneLiveSource:
         size = self._vd.PACKET_SIZE
         while not self._stop.is_set():
             try:
-                data = self.sock.recv(2048)
+                data = self.sock.recv(_MAX_DATAGRAM_BYTES)
             except TimeoutError:
                 continue
             except OSError:
@@ -119,5 +128,5 @@ class VelodyneLiveSource:
     def close(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
-            self._thread.join(timeout=1.0)
+            self._thread.join(timeout=_JOIN_TIMEOUT_S)
         self.sock.close()
