@@ -363,8 +363,9 @@ class EdgePipeline:
         return mean, cov, ok & v.valid
 
     def _backproject_views(self, v: _Views) -> _Gaussians:
-        """Step 2, the heights: at the population stature, then (`estimate_stature`) again at the
-        stature each view's column start implies where its feet were seen. Centres left 0."""
+        """Step 2, the heights: every view back-projected at the population stature, then
+        (`estimate_stature`) again at the stature its column start implies where its feet were seen
+        -> _Gaussians (V rows); their centres are set by `_drop_views`."""
         bp = self.cfg.backproject
         nv = v.cam.shape[0]
         s0 = np.full(nv, bp.stature_prior_m)
@@ -383,8 +384,9 @@ class EdgePipeline:
         return _Gaussians(mean, cov, valid, s0, st_sd, np.zeros((nv, 2)))
 
     def _drop_views(self, v: _Views, g: _Gaussians) -> tuple[_Views, _Gaussians]:
-        """Step 2, the cut: each view's centre (its joints' information-fused mean); views with
-        fewer than `_MIN_VIEW_JOINTS` joints or farther than `max_range_m` from their camera go."""
+        """Step 2, the cut: sets each view's centre g.center (V, 2) (`person_centers` of the view
+        alone), then drops the views with fewer than `_MIN_VIEW_JOINTS` valid joints or a centre
+        farther than `max_range_m` from their camera -> (views, Gaussians) of the V' kept."""
         nv = v.cam.shape[0]
         keep = g.valid.sum(axis=1) >= _MIN_VIEW_JOINTS
         if nv:
