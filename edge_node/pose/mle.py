@@ -687,7 +687,7 @@ _HEAD_SHOULDER = np.array([NOSE, L_EYE, R_EYE, L_EAR, R_EAR, L_SHOULDER, R_SHOUL
 _MAX_COLUMN_SLIDE = 3.0
 _RAY_XY_GUARD = 1e-6  # |d_xy|^2 floor of a near-vertical ray (a camera looking straight down)
 # statures estimated from head and shoulder heights are clipped to this range (m): beyond the
-# simulated and the adult population's range (1.45-2.05 m) a height is a detection error
+# simulated bodies' range (`sim.skeleton.sample_bodies`, 1.45-2.05 m) a height is a detection error
 _STATURE_RANGE_M = (1.4, 2.1)
 
 
