@@ -587,6 +587,9 @@ def _newton_reference(prob: _Problem, x: np.ndarray, max_iter: int, tol: float,
 # The bones never join the face (joints 0-4) to the body (5-16): the Hessian is block
 # diagonal with a (15, 15) and a (36, 36) block, inverted separately.
 _FACE = 15  # 3 x 5 face joints
+# added to the Hessian's diagonal before the Laplace inverse (cost units per m^2, negligible beside
+# any data or bone term): keeps a block that is positive definite only to rounding invertible
+_LAPLACE_JITTER = 1e-12
 if any((a < 5) != (b < 5) for a, b in BONES):
     raise ImportError("edge_node.pose.mle assumes that no bone joins the face (joints 0-4) to the body")
 
@@ -604,7 +607,7 @@ def _laplace_cov(prob: _Problem, x: np.ndarray, H: np.ndarray, h_exact: np.ndarr
     if not h_exact.all():
         redo = np.flatnonzero(~h_exact)
         Hh[redo] = 0.5 * prob.select(redo).derivatives(x[redo], True)[2]
-    Hh.reshape(p, -1)[:, _FLAT_DIAG] += 1e-12
+    Hh.reshape(p, -1)[:, _FLAT_DIAG] += _LAPLACE_JITTER
     cov = np.zeros_like(Hh)
     guarded = {}
     for sl in (slice(0, _FACE), slice(_FACE, 3 * NJ)):
@@ -619,7 +622,7 @@ def _laplace_cov(prob: _Problem, x: np.ndarray, H: np.ndarray, h_exact: np.ndarr
                 except np.linalg.LinAlgError:  # not a minimum of the exact cost: the guarded Hessian
                     if i not in guarded:
                         guarded[i] = 0.5 * prob.select(np.array([i])).derivatives(x[i : i + 1], False)[2][0]
-                    blk[i] = guarded[i][sl, sl] + 1e-12 * np.eye(blk.shape[-1])
+                    blk[i] = guarded[i][sl, sl] + _LAPLACE_JITTER * np.eye(blk.shape[-1])
         cov[:, sl, sl] = np.linalg.inv(blk)
     return cov
 
