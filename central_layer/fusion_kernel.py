@@ -1,9 +1,10 @@
 """Compiled (numba) kernels of cross-node association and planar fusion, on 2x2 blocks.
 
-The same mathematics as the numpy in `association.py` (`mahalanobis_cost`, `inv2`, the
-information-form cluster update of `cluster_rows_reference`) and `fusion.py` (`_floor_cov`),
-operation for operation, and the per-cluster sums and selections of `fusion.fuse_frames` (their
-numpy forms are the references of tests/test_cl_fusion_kernel.py). Arrays (float64 unless
+The same mathematics as the numpy in `association.py` (`mahalanobis_cost`) and in the
+specification tests/reference/fusion_kernel_spec.py (`inv2`, the information-form cluster update
+of `cluster_rows`, the covariance floor of `detection_rows`), operation for operation, and the
+per-cluster sums and selections of `fusion.fuse_frames` (their numpy forms are the references of
+tests/test_cl_fusion_kernel.py). Arrays (float64 unless
 said, C-contiguous); n detections (rows), N clusters:
 
     pos (n, 2), cov (n, 2, 2)      planar position estimates and their covariances
@@ -25,6 +26,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from central_layer.tracking_kernel import wrap_angle  # the one wrap (schemas.geometry), compiled
 
 _F8_1 = "float64[::1]"
 _F8_2 = "float64[:, ::1]"
@@ -109,7 +112,7 @@ def detection_rows(pose, pose_cov, floor_var, yaw_floor_var, pos, cov, yaw, yaw_
 
     pose (n, 3) [x, y, yaw], pose_cov (n, 3, 3) -> pos (n, 2), cov (n, 2, 2), yaw (n,), yaw_var (n,):
 
-        C = (C_xy + C_xy^T) / 2 + floor_var I  (`fusion._floor_cov`),  yaw_var = C_yaw + yaw_floor_var.
+        C = (C_xy + C_xy^T) / 2 + floor_var I,  yaw_var = C_yaw + yaw_floor_var.
     """
     for n in range(pose.shape[0]):
         pos[n, 0] = pose[n, 0]
@@ -408,13 +411,12 @@ def merge_multiview(mv_cluster, ok, position, joints, valid, yaw, yaw_var, yaw_f
 def cluster_yaws(yaw, wsum, yaw_var_max, yaw_var, yaw_valid):  # pragma: no cover - compiled
     """The precision-weighted circular mean of each cluster's yaws from its sums (`cluster_table`):
     yaw (N,) = atan2(ws, wc) on entry (numpy's arctan2, computed by the caller), wrapped in place
-    to (-pi, pi] as `ekf.wrap_angle` does it (w = mod(a + pi, 2 pi) - pi, then -pi -> pi); from
+    to (-pi, pi] in place (`schemas.geometry.wrap_angle`); from
     wsum (N,): yaw_var (N,) = 1 / wsum where finite and > 0, else 1, and yaw_valid (N,) =
     1 / wsum finite and <= yaw_var_max.
     """
     for c in range(yaw.shape[0]):
-        w = (yaw[c] + math.pi) % (2.0 * math.pi) - math.pi  # mod with the sign of the divisor, as np.mod
-        yaw[c] = w + 2.0 * math.pi if w <= -math.pi else w
+        yaw[c] = wrap_angle(yaw[c])
         v = 1.0 / wsum[c]
         yaw_valid[c] = math.isfinite(v) and v <= yaw_var_max
         yaw_var[c] = v if math.isfinite(v) and v > 0 else 1.0

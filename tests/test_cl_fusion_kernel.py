@@ -1,4 +1,5 @@
-"""The compiled association / fusion kernels (`central_layer.fusion_kernel`) against numpy references."""
+"""The association / fusion cores around the compiled kernels (`central_layer.fusion_kernel`): assignment
+properties and fuse_frames (each kernel against its numpy specification: tests/test_kernel_specs.py)."""
 
 import numpy as np
 import pytest
@@ -7,37 +8,12 @@ from scipy.optimize import linear_sum_assignment
 from central_layer import fusion_kernel as K
 from central_layer.association import (
     _BIG,
-    cluster_across_nodes,
     cluster_rows,
-    cluster_rows_reference,
     gated_assignment,
-    gated_costs,
-    mahalanobis_cost,
 )
-from central_layer.fusion import _floor_cov
-
-
-def _covs(rng, n, scale=0.05):
-    A = rng.normal(size=(n, 2, 2)) * scale
-    return A @ np.swapaxes(A, 1, 2) + 0.2 * scale**2 * np.eye(2)
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_gated_costs_equal_the_numpy_cost_and_gate(seed):
-    rng = np.random.default_rng(seed)
-    N, M = rng.integers(1, 9, 2)
-    pa, pb = rng.uniform(0, 2, (N, 2)), rng.uniform(0, 2, (M, 2))
-    Ca, Cb = _covs(rng, N), _covs(rng, M)
-    Ca[0] = 0.0  # a degenerate pair covariance only if both are zero: det floored at 1e-18
-    Cb[0] = 0.0
-    ca, cb = rng.integers(0, 2, N), rng.integers(0, 2, M)
-    cost, adm = gated_costs(pa, Ca, ca, pb, Cb, cb, gate_chi2=13.8, gate_m=0.8)
-    d2, logdet = mahalanobis_cost(pa, Ca, pb, Cb)
-    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
-    ref_adm = (d2 <= 13.8) & (dist <= 0.8) & (ca[:, None] == cb[None, :])
-    np.testing.assert_allclose(cost, d2 + logdet, rtol=1e-12, atol=1e-12)
-    assert np.array_equal(adm, ref_adm)
-    assert adm.any() or not ref_adm.any()
+from tests.fusion_cases import covs as _covs
+from tests.fusion_cases import crowded_scene
+from tests.reference.fusion_kernel_spec import floor_cov as _floor_cov
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -52,191 +28,6 @@ def test_gated_assignment_keeps_exactly_the_admissible_optimal_pairs(seed):
     assert a.pairs.tolist() == np.stack([r[ok], c[ok]], 1).tolist()
     assert a.unmatched_rows.tolist() == sorted(set(range(N)) - set(r[ok].tolist()))
     assert a.unmatched_cols.tolist() == sorted(set(range(M)) - set(c[ok].tolist()))
-
-
-def _scene(rng, n_nodes=4, n_obj=8):
-    """n_nodes noisy views of n_obj objects of two classes (each node misses some, adds clutter)."""
-    truth = rng.uniform(0, 6, (n_obj, 2))
-    cls_t = rng.integers(0, 2, n_obj)
-    pos, cov, cls, sizes = [], [], [], []
-    for _ in range(n_nodes):
-        seen = np.flatnonzero(rng.random(n_obj) < 0.8)
-        clutter = rng.integers(0, 2)
-        p = np.concatenate([truth[seen] + rng.normal(0, 0.05, (seen.size, 2)), rng.uniform(0, 6, (clutter, 2))])
-        pos.append(p)
-        cov.append(_covs(rng, p.shape[0]))
-        cls.append(np.concatenate([cls_t[seen], rng.integers(0, 2, clutter)]))
-        sizes.append(p.shape[0])
-    return pos, cov, cls, np.concatenate([[0], np.cumsum(sizes)])
-
-
-@pytest.mark.parametrize("seed", range(8))
-def test_compiled_clustering_equals_the_numpy_reference(seed):
-    rng = np.random.default_rng(seed)
-    pos, cov, cls, offs = _scene(rng, n_nodes=int(rng.integers(1, 5)))
-    if seed == 3:  # a node with no detections in the middle
-        pos[0], cov[0], cls[0] = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, int)
-        offs = np.concatenate([[0], np.cumsum([p.shape[0] for p in pos])])
-    args = np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), offs
-    got = cluster_rows(*args, gate_chi2=13.8, gate_m=0.8)
-    ref = cluster_rows_reference(*args, gate_chi2=13.8, gate_m=0.8)
-    assert np.array_equal(got.cid, ref.cid) and np.array_equal(got.cls, ref.cls)
-    assert (got.cid >= 0).all() and got.n == ref.n
-    np.testing.assert_allclose(got.position, ref.position, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(got.cov, ref.cov, rtol=1e-12, atol=1e-15)
-    # the list form: every detection once, at most one per node per cluster, classes agree
-    cl = cluster_across_nodes(pos, cov, cls, gate_chi2=13.8, gate_m=0.8)
-    assert sorted(m for c in cl for m in c) == sorted((k, i) for k in range(len(pos)) for i in range(pos[k].shape[0]))
-    for c in cl:
-        assert len({k for k, _ in c}) == len(c)
-        assert len({int(cls[k][i]) for k, i in c}) == 1
-
-
-def test_detection_rows_floor_the_covariances():
-    rng = np.random.default_rng(0)
-    n = 7
-    pose = rng.normal(size=(n, 3))
-    pose_cov = rng.normal(size=(n, 3, 3))
-    pos, cov, yaw, yv = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty(n), np.empty(n)
-    K.detection_rows(pose, pose_cov, 0.04**2, 0.08**2, pos, cov, yaw, yv)
-    assert np.array_equal(pos, pose[:, :2]) and np.array_equal(yaw, pose[:, 2])
-    np.testing.assert_allclose(cov, _floor_cov(pose_cov[:, :2, :2], 0.04), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(yv, pose_cov[:, 2, 2] + 0.08**2, rtol=0, atol=1e-15)
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_cluster_table_equals_the_numpy_sums_and_selections(seed):
-    """`cluster_table` against the numpy it replaces in `fuse_frames`: one-hot sums of the yaws,
-    best score (robots score 1), sizes, the skeleton of one-person clusters, the fused clusters
-    (several person rows, all with views) and each person's fused person."""
-    rng = np.random.default_rng(seed)
-    n, N = 30, 16
-    cid = np.concatenate([np.arange(N), rng.integers(0, N, n - N)])
-    rng.shuffle(cid)
-    is_p = rng.random(n) < 0.8
-    person = np.full(n, -1, np.int64)
-    person[is_p] = np.arange(is_p.sum())
-    P = int(is_p.sum())
-    yaw, yv, p_score = rng.uniform(-3, 3, n), rng.uniform(0.01, 1, n), rng.random(P)
-    views = rng.random(n) < 0.9
-    c_cls = rng.integers(0, 2, N)
-    joints, jv = rng.normal(size=(P, 17, 3)), rng.random((P, 17)) < 0.8
-    ws, wc, wsum, best = (np.empty(N) for _ in range(4))
-    count, mv, q_of = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(P, np.int64)
-    out_j, out_jv = np.empty((N, 17, 3)), np.empty((N, 17), bool)
-    Q = K.cluster_table(yaw, yv, p_score, person, cid, views, c_cls, 0, joints, jv, ws, wc, wsum, best, count,
-                        out_j, out_jv, mv, q_of)
-    onehot = np.zeros((N, n))
-    onehot[cid, np.arange(n)] = 1.0
-    w = 1.0 / yv
-    score = np.ones(n)
-    score[is_p] = p_score
-    np.testing.assert_allclose(ws, onehot @ (w * np.sin(yaw)), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(wc, onehot @ (w * np.cos(yaw)), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(wsum, onehot @ w, rtol=1e-12)
-    assert np.array_equal(best, [score[cid == c].max() for c in range(N)])
-    assert np.array_equal(count, onehot.sum(1))
-    first = np.array([np.flatnonzero(cid == c)[0] for c in range(N)])
-    single = np.flatnonzero((count == 1) & is_p[first])
-    ref_j, ref_jv = np.zeros((N, 17, 3)), np.zeros((N, 17), bool)
-    ref_j[single], ref_jv[single] = joints[person[first[single]]], jv[person[first[single]]]
-    assert np.array_equal(out_j, ref_j) and np.array_equal(out_jv, ref_jv)
-    mv_idx = np.flatnonzero((count > 1) & (c_cls == 0) & (onehot @ ~views == 0))
-    assert Q == mv_idx.size and mv[:Q].tolist() == mv_idx.tolist()
-    assert single.size and Q  # both kinds occur
-    q_of_cluster = np.full(N, -1)
-    q_of_cluster[mv_idx] = np.arange(Q)
-    assert q_of.tolist() == q_of_cluster[cid[is_p]].tolist()
-
-
-@pytest.mark.parametrize("with_nodes", [True, False])
-def test_merge_multiview_and_cluster_yaws_equal_numpy(with_nodes):
-    """`merge_multiview` + `cluster_yaws` against the numpy they replace in `fuse_frames`: the MLE's
-    pose and skeleton into its clusters where it is ok, its usable yaws into the circular mean
-    (added or alone), then the wrapped mean yaw and its variance; bit for bit."""
-    from central_layer.ekf import wrap_angle
-
-    rng = np.random.default_rng(7)
-    N, Q = 12, 7
-    ws, wc, wsum = rng.normal(size=N), rng.normal(size=N), rng.uniform(0.5, 50, N)
-    wsum[0] = 0.0  # no information: variance 1, no valid yaw
-    wsum[1] = 0.2  # variance 5 > yaw_var_max
-    mv_cluster = rng.choice(np.arange(2, N), Q, replace=False).astype(np.int64)
-    ok = rng.random(Q) < 0.8
-    pos, joints, valid = rng.normal(size=(Q, 2)), rng.normal(size=(Q, 17, 3)), rng.random((Q, 17)) < 0.7
-    yaw, yaw_var = rng.uniform(-np.pi, np.pi, Q), rng.uniform(1e-3, 0.5, Q)
-    yaw[0], yaw_var[1], yaw_var[2] = np.nan, 0.0, np.inf  # not usable
-    out_p, out_j, out_jv = rng.normal(size=(N, 2)), rng.normal(size=(N, 17, 3)), rng.random((N, 17)) < 0.5
-    ref = [a.copy() for a in (out_p, out_j, out_jv, ws, wc, wsum)]
-    K.merge_multiview(mv_cluster, ok, pos, joints, valid, yaw, yaw_var, 0.08**2, with_nodes, out_p, out_j, out_jv,
-                      ws, wc, wsum)
-    r_p, r_j, r_jv, r_ws, r_wc, r_wsum = ref
-    q = np.flatnonzero(ok)
-    c = mv_cluster[q]
-    r_p[c], r_j[c], r_jv[c] = pos[q], joints[q], valid[q]
-    ym, yvm = yaw[q], yaw_var[q]
-    good = np.isfinite(ym) & np.isfinite(yvm) & (yvm > 0)
-    c, ym, wm = c[good], ym[good], 1.0 / (yvm[good] + 0.08**2)
-    if with_nodes:  # a skeleton facing away from the nodes' mean counts front/back flipped
-        flip = (r_wsum[c] > 0) & (np.sin(ym) * r_ws[c] + np.cos(ym) * r_wc[c] < 0)
-        ym = np.where(flip, ym + np.pi, ym)
-        assert flip.any() and not flip.all()
-        r_ws[c] += wm * np.sin(ym)
-        r_wc[c] += wm * np.cos(ym)
-        r_wsum[c] += wm
-    else:
-        r_ws[c], r_wc[c], r_wsum[c] = wm * np.sin(ym), wm * np.cos(ym), wm
-    for got, want in zip((out_p, out_j, out_jv, ws, wc, wsum), (r_p, r_j, r_jv, r_ws, r_wc, r_wsum)):
-        assert np.array_equal(got, want)
-    out_yaw, out_yv, yaw_valid = np.arctan2(ws, wc), np.empty(N), np.empty(N, bool)
-    K.cluster_yaws(out_yaw, wsum, 1.0, out_yv, yaw_valid)
-    with np.errstate(divide="ignore"):
-        ref_yv = 1.0 / wsum
-    assert np.array_equal(out_yaw, wrap_angle(np.arctan2(ws, wc)))
-    assert yaw_valid.tolist() == (np.isfinite(ref_yv) & (ref_yv <= 1.0)).tolist()
-    assert np.array_equal(out_yv, np.where(np.isfinite(ref_yv) & (ref_yv > 0), ref_yv, 1.0))
-    assert not yaw_valid[0] and out_yv[0] == 1.0 and not yaw_valid[1]
-    # wrapping as ekf.wrap_angle does it, also at and beyond the ends
-    a = np.array([np.pi, -np.pi, 0.0, 3 * np.pi, -2.5 * np.pi, np.nextafter(-np.pi, 0.0), np.nan])
-    b = a.copy()
-    K.cluster_yaws(b, np.ones(a.size), 1.0, np.empty(a.size), np.empty(a.size, bool))
-    np.testing.assert_array_equal(b, wrap_angle(a))
-
-
-def test_frame_rows_layout():
-    n_p, n_r = np.array([2, 0, 3, 1]), np.array([1, 2, 0, 0])
-    hv = np.array([True, False, True, True])
-    n = int(n_p.sum() + n_r.sum())
-    offs, node, person = np.empty(5, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    cls, views = np.empty(n, np.int64), np.empty(n, bool)
-    K.frame_rows(n_p, n_r, hv, 0, 1, offs, cls, node, person, views)
-    assert offs.tolist() == [0, 3, 5, 8, 9]
-    assert cls.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0]
-    assert node.tolist() == [0, 0, 0, 1, 1, 2, 2, 2, 3]
-    assert person.tolist() == [0, 1, -1, -1, -1, 2, 3, 4, 5]
-    assert views.tolist() == [True] * 3 + [False] * 2 + [True] * 4
-
-
-def test_member_means_average_the_members_and_give_their_bones():
-    from edge_node.pose.anthropometry import BONE_RATIO, bone_lengths_from_stature, bone_sigma
-
-    rng = np.random.default_rng(2)
-    q_of = np.array([0, 1, -1, 1, 0, 2, -1, 1])
-    joints, stature = rng.normal(size=(8, 17, 3)), rng.uniform(1.5, 1.9, 8)
-    ratio, B = np.array(BONE_RATIO, float), len(BONE_RATIO)
-    init, st, bl, bs = np.empty((3, 17, 3)), np.empty(3), np.empty((3, B)), np.empty((3, B))
-    assert K.member_means(q_of, joints, stature, ratio, 0.05, 0.015, init, st, bl, bs)
-    for q in range(3):
-        sel = q_of == q
-        np.testing.assert_allclose(init[q], joints[sel].mean(0), rtol=1e-13, atol=1e-15)
-        np.testing.assert_allclose(st[q], stature[sel].mean(), rtol=1e-13)
-    # as the edge node's anthropometry does it, bit for bit
-    assert np.array_equal(bl, bone_lengths_from_stature(st))
-    assert np.array_equal(bs, bone_sigma(bl, 0.05, 0.015))
-    # a fused person without members: zeros, and a stature bone_lengths_from_stature rejects
-    init, st, bl, bs = np.empty((4, 17, 3)), np.empty(4), np.empty((4, B)), np.empty((4, B))
-    assert not K.member_means(q_of, joints, stature, ratio, 0.05, 0.015, init, st, bl, bs)
-    assert np.array_equal(init[3], np.zeros((17, 3))) and st[3] == 0.0
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -266,55 +57,19 @@ def test_disjoint_pairs_are_the_admissible_part_of_the_assignment(seed):
         assert K.disjoint_pairs(adm, rows, cols) == -1
 
 
-def test_skeleton_poses_equal_the_hip_midpoint_and_the_edge_yaw():
-    """`skeleton_poses` against numpy: the hip midpoint and `yaw_of_map` (the edge node's torso yaw)
-    with the all-joints map; non-finite skeletons or Cov_F give the zeroed skeleton's pose."""
-    from edge_node.pose.yaw import ALL_VALID_MAP, yaw_of_map
-    from schemas.skeleton import L_HIP, R_HIP
-
-    rng = np.random.default_rng(3)
-    Q = 9
-    joints = rng.normal(size=(Q, 17, 3))
-    joints[1] = 0.0  # degenerate torso: F = 0, not usable
-    A = rng.normal(size=(Q, 2, 2)) * 0.1
-    cov = A @ np.swapaxes(A, 1, 2)
-    cov[2] *= 1e-12  # variance clipped at 1e-6
-    cov[3] *= 1e6  # ... and at pi^2
-    joints[4, 7, 1] = np.nan
-    cov[5, 0, 1] = np.inf
-    L = np.repeat(ALL_VALID_MAP[None], Q, 0)
-    for has_cov in (True, False):
-        finite, pos, yaw, var = np.empty(Q, bool), np.empty((Q, 2)), np.empty(Q), np.empty(Q)
-        K.skeleton_poses(joints, has_cov, cov, np.array(ALL_VALID_MAP), L_HIP, R_HIP, finite, pos, yaw, var)
-        fin = np.isfinite(joints).all(axis=(1, 2)) & (np.isfinite(cov).all(axis=(1, 2)) | (not has_cov))
-        assert finite.tolist() == fin.tolist()
-        zj = np.where(fin[:, None, None], joints, 0.0)
-        ref_y, ref_v = yaw_of_map(L, zj, np.where(fin[:, None, None], cov, 1.0) if has_cov else None)
-        np.testing.assert_allclose(pos, 0.5 * (zj[:, L_HIP, :2] + zj[:, R_HIP, :2]), rtol=0, atol=0)
-        np.testing.assert_allclose(yaw, ref_y, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(var, ref_v, rtol=1e-10, atol=0)
-    assert var[1] == np.pi**2 and yaw[1] == 0.0
-
-
-def test_crowded_clustering_takes_the_assignment_and_equals_the_reference(monkeypatch):
+def test_crowded_clustering_takes_the_assignment(monkeypatch):
     """Objects closer than the gate: competing pairs go back to `linear_sum_assignment` (the kernel
-    merges only nodes with disjoint admissible pairs); the result still equals the reference."""
+    merges only nodes with disjoint admissible pairs; these scenes are cases of the clustering's
+    spec pair in tests/test_kernel_specs.py)."""
     import central_layer.association as assoc
 
     calls = []
     lsa = assoc.linear_sum_assignment
     monkeypatch.setattr(assoc, "linear_sum_assignment", lambda c: calls.append(c.shape) or lsa(c))
     for seed in range(6):
-        rng = np.random.default_rng(100 + seed)
-        truth = rng.uniform(0, 0.6, (6, 2))
-        pos = [truth + rng.normal(0, 0.05, truth.shape) for _ in range(4)]
-        cov = [_covs(rng, 6, scale=0.1) for _ in range(4)]
-        cls = [np.zeros(6, int)] * 4
-        args = np.concatenate(pos), np.concatenate(cov), np.concatenate(cls), np.arange(0, 25, 6)
+        args = crowded_scene(np.random.default_rng(100 + seed))
         got = cluster_rows(*args, gate_chi2=13.8, gate_m=0.8)
-        ref = cluster_rows_reference(*args, gate_chi2=13.8, gate_m=0.8)
-        assert np.array_equal(got.cid, ref.cid)
-        np.testing.assert_allclose(got.position, ref.position, rtol=1e-12, atol=1e-12)
+        assert (got.cid >= 0).all()
     assert calls  # the assignment was needed
 
 

@@ -245,17 +245,19 @@ def test_stopping_person_is_not_extrapolated_through():
     assert r[:, 1].mean() <= 0.065
 
 
-def _use_numpy_reference_imm(monkeypatch):
-    """Make the tracker run the numpy reference of the IMM (imm.*_reference) instead of the compiled kernels."""
+def _use_imm_spec(monkeypatch):
+    """Make the tracker run the IMM's numpy specification (tests/reference/tracking_kernel_spec.py)
+    instead of the compiled kernels."""
     from central_layer import ekf, imm
+    from tests.reference import tracking_kernel_spec as spec
 
     calls = []
 
     def predict_combined(xs, Ps, mu, dt, models):
         calls.append("predict")
         noises = [ekf.ProcessNoise(*row) for row in models.noise]
-        x1, P1, c = imm.predict_batch_reference(xs, Ps, mu, dt, noises, models.rates)
-        return (x1, P1, c, *imm.combine_batch_reference(x1, P1, c))
+        x1, P1, c = spec.predict_batch(xs, Ps, mu, dt, noises, models.rates)
+        return (x1, P1, c, *spec.combine_batch(x1, P1, c))
 
     def update_detections(xs, Ps, c, pos, pos_cov, yaw, yaw_var, rows, use_yaw, no_yaw_var):
         calls.append("update")
@@ -266,12 +268,12 @@ def _use_numpy_reference_imm(monkeypatch):
         R = np.zeros((K, 3, 3))
         R[:, :2, :2] = pos_cov[rows]
         R[:, 2, 2] = np.where(use_yaw, yaw_var[rows], no_yaw_var)
-        x1, P1, mu = imm.update_batch_reference(xs, Ps, c, z, R)
-        return (x1, P1, mu, *imm.combine_batch_reference(x1, P1, mu), None)
+        x1, P1, mu = spec.update_batch(xs, Ps, c, z, R)
+        return (x1, P1, mu, *spec.combine_batch(x1, P1, mu), None)
 
     monkeypatch.setattr(imm, "predict_combined", predict_combined)
     monkeypatch.setattr(imm, "update_detections", update_detections)
-    monkeypatch.setattr(imm, "combine_batch", imm.combine_batch_reference)
+    monkeypatch.setattr(imm, "combine_batch", spec.combine_batch)
     return calls
 
 
@@ -292,16 +294,16 @@ def _people_and_robot_frames():
     return out
 
 
-def test_compiled_tracker_equals_numpy_reference(monkeypatch):
-    """The tracker on the compiled IMM kernels gives the numpy reference's tracks to 1e-9
+def test_compiled_tracker_equals_the_imm_spec(monkeypatch):
+    """The tracker on the compiled IMM kernels gives the numpy specification's tracks to 1e-9
     (people with the stopping model, the robot's 2-model IMM, out-of-order re-filtering, publish extrapolation)."""
     frames = _people_and_robot_frames()
     cfg = TrackerConfig(estimate_clock_offsets=False)
     fast = _run(frames, 6.5, cfg)
     with monkeypatch.context() as m:
-        calls = _use_numpy_reference_imm(m)
+        calls = _use_imm_spec(m)
         ref = _run(frames, 6.5, cfg)
-        assert "predict" in calls and "update" in calls  # the reference really ran
+        assert "predict" in calls and "update" in calls  # the specification really ran
         ref_out = [ref.tracks_at(t) for t in (6.0, 6.2, 5.9)]
     assert fast.counters == ref.counters and fast.counters["refilters"] > 0
     for t, b in zip((6.0, 6.2, 5.9), ref_out):
@@ -311,38 +313,3 @@ def test_compiled_tracker_equals_numpy_reference(monkeypatch):
         d = a.state - b.state
         d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
         assert np.abs(d).max() <= 1e-9 and np.abs(a.cov - b.cov).max() <= 1e-9
-
-
-def test_yaw_gate_kernel_equals_the_scalar_gate():
-    """`tracking_kernel.yaw_gate` = the yaw gate per pair: nu = wrap(yaw_d - x_yaw) (the kernels'
-    `wrap_angle`, as the tracker's scalar gate used it), within iff
-    nu^2 / (P_yaw + yaw_var_d) <= gate (numpy's division: a zero variance gives inf / NaN, beyond);
-    no yaw where the detection's yaw is not valid."""
-    from central_layer import tracking_kernel as tk
-
-    rng = np.random.default_rng(3)
-    K, D = 6, 8
-    x = rng.normal(size=(K, 5)) * 3.0
-    P = np.zeros((K, 5, 5))
-    P[:, 2, 2] = rng.uniform(0.01, 0.5, K)
-    P[0, 2, 2] = 0.0
-    yaw, yaw_var = rng.uniform(-np.pi, np.pi, D), rng.uniform(0.01, 0.3, D)
-    yaw_var[0] = 0.0  # with P[0] = 0: 0 / 0 or x / 0
-    valid = rng.random(D) < 0.8
-    valid[0] = True
-    rows = np.array([0, 0, 1, 2, 3, 4, 5, 5], np.int64)
-    cols = np.arange(D, dtype=np.int64)
-    nu, state = np.empty(D), np.empty(D, np.int64)
-    tk.yaw_gate(x, P, rows, yaw, yaw_var, valid, cols, 9.0, nu, state)
-    for n in range(D):
-        r, d = rows[n], cols[n]
-        if not valid[d]:
-            assert state[n] == tk.YAW_NONE
-            continue
-        ref_nu = tk.wrap_angle(yaw.item(d) - x.item(r, 2))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            within = np.float64(ref_nu * ref_nu) / (P[r, 2, 2] + yaw_var[d]) <= 9.0
-        assert nu[n] == ref_nu
-        assert state[n] == (tk.YAW_WITHIN if within else tk.YAW_BEYOND)
-    assert state[0] == tk.YAW_BEYOND and set(state.tolist()) == {tk.YAW_NONE, tk.YAW_WITHIN, tk.YAW_BEYOND}
-
