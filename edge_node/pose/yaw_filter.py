@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from schemas.geometry import wrap_angle
+
 
 # a new tracklet's velocity variance (m^2/s^2) and yaw-rate variance (rad^2/s^2): about 1 m/s and
 # 1 rad/s, a walking person's scale, until measurements say more
@@ -50,12 +52,6 @@ _NEW_YAW_RATE_VAR = 1.0
 _MIN_HITS_HEADING = 3
 # assignment cost of a (person, tracklet) pair outside the gate: above any gated cost
 _FORBIDDEN_COST = 1e6
-
-
-def _wrap(a):
-    """Angles to (-pi, pi] through the unit circle. Not `schemas.geometry.wrap_angle` (the modulo
-    form): equal to ~1e-16, not bitwise, and the yaw figures were measured with this one."""
-    return np.angle(np.exp(1j * np.asarray(a, dtype=float)))
 
 
 @dataclass
@@ -99,15 +95,15 @@ class YawFilter:
         Fy = np.array([[1.0, dt], [0.0, 1.0]])
         gy = np.array([dt**2 / 2, dt])
         tr.y = Fy @ tr.y
-        tr.y[0] = _wrap(tr.y[0])
+        tr.y[0] = wrap_angle(tr.y[0])
         tr.Py = Fy @ tr.Py @ Fy.T + self.yaw_accel_sigma**2 * np.outer(gy, gy)
         tr.t = t
 
     def _yaw_update(self, tr: _Track, z: float, r: float) -> None:
         S = tr.Py[0, 0] + r
         K = tr.Py[:, 0] / S
-        tr.y = tr.y + K * _wrap(z - tr.y[0])
-        tr.y[0] = _wrap(tr.y[0])
+        tr.y = tr.y + K * wrap_angle(z - tr.y[0])
+        tr.y[0] = wrap_angle(tr.y[0])
         tr.Py = tr.Py - np.outer(K, tr.Py[0, :])
 
     def update(self, t: float, position: np.ndarray, yaw: np.ndarray, yaw_var: np.ndarray):
@@ -177,21 +173,21 @@ class YawFilter:
         v = tr.x[2:]
         speed = float(np.hypot(*v))
         heading = float(np.arctan2(v[1], v[0]))
-        if tr.hits >= _MIN_HITS_HEADING and speed >= self.min_speed and abs(_wrap(heading - tr.y[0])) <= self.facing_gate:
+        if tr.hits >= _MIN_HITS_HEADING and speed >= self.min_speed and abs(wrap_angle(heading - tr.y[0])) <= self.facing_gate:
             sv2 = float(np.trace(tr.P[2:, 2:])) / 2
             self._yaw_update(tr, heading, sv2 / speed**2 + self.facing_var)
 
     def _unflip(self, tr: _Track, z: float) -> float:
         """The torso yaw z to apply to tr: z + pi for a view that looks front/back flipped, or z
         after turning the tracklet by pi when `flip_confirm` such views came in a row."""
-        if abs(_wrap(z - tr.y[0])) <= self.flip_gate:
+        if abs(wrap_angle(z - tr.y[0])) <= self.flip_gate:
             tr.flips = 0
             return z
         tr.flips += 1
         # a young tracklet (born on its first torso yaw, 2 % of which are flipped) turns sooner
         if tr.flips >= (self.flip_confirm - 1 if tr.hits <= self.flip_confirm + 1 else self.flip_confirm):
-            tr.y[0] = _wrap(tr.y[0] + np.pi)
+            tr.y[0] = wrap_angle(tr.y[0] + np.pi)
             tr.y[1] = 0.0
             tr.flips = 0
             return z
-        return float(_wrap(z + np.pi))  # this view is flipped
+        return float(wrap_angle(z + np.pi))  # this view is flipped
