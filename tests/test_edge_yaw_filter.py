@@ -4,13 +4,14 @@ young tracklets born on a flipped view, coasting through missed frames, people p
 import numpy as np
 
 from edge_node.pose.yaw_filter import YawFilter
+from schemas.geometry import wrap_angle
 
 DT = 0.1
 VAR = np.radians(15.0) ** 2
 
 
 def _wrapped(a):
-    return np.abs(np.angle(np.exp(1j * np.asarray(a, float))))
+    return np.abs(wrap_angle(np.asarray(a, float)))
 
 
 def test_one_flipped_torso_yaw_does_not_turn_a_standing_person():
