@@ -40,8 +40,8 @@ that needs only the covariance G Cov G^T of r linear functions G (r, 51) of the
 joints, like the yaw's, passes `cov_map` and the kernel does r solves with the
 factor instead of inverting it). The data terms (`quadratic_data`) and the
 start's candidate search (`start_kernel`) are compiled too; the kernels load
-from numba's on-disk cache at import (`warmup()` also touches the lazily
-loaded ones).
+from numba's on-disk cache at import (`edge_node.warmup` and `central_layer.warmup`
+also touch the lazily loaded ones).
 
 The back-projected Gaussians are ~30x longer along each ray than across, so
 the start matters: `initial_pose` slides every view's mean along its ray
@@ -57,7 +57,7 @@ import numpy as np
 
 from edge_node.pose import mle_kernel as _kernel
 from edge_node.pose import start_kernel as _start_kernel
-from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates, template_pose
+from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates
 from schemas.skeleton import (
     BONES, L_ANKLE, L_EAR, L_EYE, L_HIP, L_KNEE, L_SHOULDER, NOSE, NUM_JOINTS, R_ANKLE, R_EAR, R_EYE, R_HIP, R_KNEE,
     R_SHOULDER,
@@ -700,16 +700,3 @@ def _best_candidate_compiled(cen, st, view_mean, d, view_valid, view_person, wsu
         c(cen, dtype=float), c(st, dtype=float), _TEMPLATES, cs, sn, c(view_mean), c(d), c(view_valid),
         c(view_person), c(wsum, dtype=float), c(lm), c(lv), c(m), c(axis), c(obs), c(A), BONE_RATIO, _IA64, _IB64,
         c(w), _STEPS_CHILD, _STEPS_PARENT, _STEPS_BONE, _STEPS_PTR)
-
-
-def warmup() -> None:
-    """Run one small synthetic person through `initial_pose` and `refine_poses`, so that every
-    compiled kernel is loaded from numba's cache (or compiled) before the first real frame.
-    For process start (the shells call it); the result is discarded."""
-    joints = template_pose(np.array([1.75]), np.zeros((1, 2)), np.zeros(1))  # (1, 17, 3)
-    cov = np.broadcast_to(np.diag([0.3, 0.03, 0.03]) ** 2, (1, NJ, 3, 3)).copy()
-    valid = np.ones((1, NJ), bool)
-    vp = np.zeros(1, np.int64)
-    init = initial_pose(joints, cov, valid, vp, 1, joints, cov, valid)
-    bl = 1.75 * BONE_RATIO[None]
-    refine_poses(joints, cov, valid, vp, 1, joints, cov, valid, bl, 0.05 * bl, init)
