@@ -23,8 +23,12 @@ warm: $(STAMP)
 demo: warm
 	$(BIN)/sapcope demo --scenario 6p --out runs/demo
 
+# Two workers: the real-time tests (tests/conftest.py: REALTIME_GROUP) run one after the
+# other on one of them, everything else on the other. TEST_WORKERS=0 runs it serially.
+TEST_WORKERS ?= 2
+
 test: warm
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -28,6 +28,11 @@ from tests.test_edge_capture import free_udp_port, write_video
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 SITE = REPO / "deploy" / "site.toml"
 SIZE = 320
+# How long the real-mode node is watched publishing: 20 s at 10 Hz is 200 frame instants, 6 loops of
+# the 3 s video files and ~200 LiDAR rotations, so a stall, a repeated frame or a source that stops
+# shows; every count below is per second of this window (the 60 s run this replaces asserted the
+# same per-second rates, 40 s later).
+RUN_S = 20.0
 
 
 class _FixedHead(torch.nn.Module):
@@ -87,7 +92,7 @@ def _edge(site_path, sets, duration):
     return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
-def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_s(tmp_path, router):
+def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_20_s(tmp_path, router):
     for side in ("left", "right"):
         write_video(tmp_path / f"{side}.avi", n=75, fps=25.0, size=(1280, 720))
     port = free_udp_port()
@@ -104,7 +109,7 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     with Bus(ZenohConfig(connect=(router,)), site=site.site, process="central", source="cl") as bus:
         sub = bus.subscriber(keys.detections(site.site, "isn1"), NodeDetections, capacity=2000)
         hsub = bus.subscriber(keys.health(site.site, "edge", "isn1"), Health, capacity=500)
-        proc = _edge(site_path, sets, 95.0)
+        proc = _edge(site_path, sets, RUN_S + 35.0)
         try:
             t_first = None
             deadline = time.monotonic() + 60  # start-up: kernels load, cameras open
@@ -115,7 +120,7 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
                     msgs.append((t_first, m))
                     break
             assert t_first is not None, "no NodeDetections within 60 s of start"
-            while time.monotonic() < t_first + 60.0:
+            while time.monotonic() < t_first + RUN_S:
                 m = sub.recv(timeout=0.2)
                 if m is not None:
                     msgs.append((time.monotonic(), m))
@@ -132,20 +137,21 @@ def test_real_node_on_video_files_and_a_live_lidar_publishes_at_its_rate_for_60_
     arrive = np.array([t for t, _ in msgs])
     rate = (len(msgs) - 1) / (arrive[-1] - arrive[0])
     gaps = np.diff(cap)
-    print(f"{len(msgs)} NodeDetections in 60 s: {rate:.2f} Hz, capture-stamp gaps p50 {np.median(gaps):.3f} s "
+    print(f"{len(msgs)} NodeDetections in {RUN_S:.0f} s: {rate:.2f} Hz, capture-stamp gaps p50 {np.median(gaps):.3f} s "
           f"max {gaps.max():.3f} s; people per message {np.mean([m.pose.shape[0] for _, m in msgs]):.2f}; "
           f"lidar-constrained joints per message {np.mean([m.lidar_valid.sum() for _, m in msgs]):.1f}")
     # configured 10 Hz; the node skips a grid instant only when it did not get the CPU in time. Measured
     # on the shared 2-core machine: 10.0 Hz with the load average at 3, 9.1-9.9 Hz at 4-8, 4.4-7.0 Hz at
     # 10-20 (the node then got ~0.2 of a core of the ~0.3 it needs at 10 Hz: two 720p MJPG decodes at
     # 25 fps + the frame), hence the margin
-    assert 4.0 <= rate <= 10.5 and len(msgs) >= 240
+    assert 4.0 <= rate <= 10.5 and len(msgs) >= 4.0 * RUN_S
     assert gaps.max() < 1.5 and np.all(gaps > 0)  # never stalled, never the same frame twice
     last = healths[-1]
     assert last.counters["frame_errors"] == 0 and last.status == "ok", last
     assert all(last.detail[c] == "ok" for c in ("isn1/left", "isn1/right")), last.detail
     assert sum(h.detail.get("lidar") == "ok" for h in healths) >= 0.8 * len(healths), [h.detail for h in healths]
-    assert last.counters["lidar.scans"] > 300 and last.counters["isn1/left.dropped"] > 100  # 25 fps used at 10 Hz
+    # > 5 scans/s of a 10 Hz VLP-16; > 1.7 dropped frames/s of 25 fps used at 10 Hz (15/s when on time)
+    assert last.counters["lidar.scans"] > 5.0 * RUN_S and last.counters["isn1/left.dropped"] > RUN_S * 100 / 60
     # the left camera's person, located from the video frames' detections (the one model also puts a
     # person into the right camera's image, which that camera places elsewhere)
     near = [m.pose.shape[0] and np.min(np.linalg.norm(m.pose[:, :2] - PERSON_XY, axis=1)) < 0.3 for _, m in msgs]
