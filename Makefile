@@ -23,12 +23,13 @@ warm: $(STAMP)
 demo: warm
 	$(BIN)/sapcope demo --scenario 6p --out runs/demo
 
-# Two workers: the real-time tests (tests/conftest.py: REALTIME_GROUP) run one after the
-# other on one of them, everything else on the other. TEST_WORKERS=0 runs it serially.
+# Two workers; a test that times real processes never runs beside another one that does
+# unless both only assert outcomes (tests/conftest.py: the real-time lock). TEST_WORKERS=0
+# runs the suite in one process.
 TEST_WORKERS ?= 2
 
 test: warm
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
