@@ -24,12 +24,12 @@ demo: warm
 	$(BIN)/sapcope demo --scenario 6p --out runs/demo
 
 # Two workers; a test that times real processes never runs beside another one that does
-# unless both only assert outcomes (tests/conftest.py: the real-time lock). TEST_WORKERS=0
-# runs the suite in one process.
+# unless both only assert outcomes (tests/conftest.py: real-time levels, locks and work
+# chains). TEST_WORKERS=0 runs the suite in one process.
 TEST_WORKERS ?= 2
 
 test: warm
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -14,9 +14,9 @@ SYSTEM_MARKS = ("LocalSystem(", '"demo"', "Launcher(", "bench.zenoh_memory")
 
 
 def _exclusive(item: pytest.Item) -> bool | None:
-    """True / False for a `realtime` test holding the lock alone / shared; None if it takes none."""
+    """True / False for a `realtime` test holding the real-time lock alone / shared; None if it takes none."""
     mark = item.get_closest_marker("realtime")
-    return None if mark is None else bool(mark.kwargs["exclusive"])
+    return None if mark is None else mark.kwargs["level"] != "shared"
 
 
 def test_every_real_process_test_collected_holds_the_realtime_lock(request: pytest.FixtureRequest) -> None:
@@ -35,10 +35,17 @@ def test_deadline_tests_hold_it_alone_outcome_tests_shared(request: pytest.Fixtu
     expect = {"test_central_loss_stops_the_bed_and_restart_resumes": True,  # stop within watchdog + ramp + 0.1 s
               "test_edge_node_silent_then_killed_the_bed_creeps_through_its_area": True,
               "test_demo_completes_the_6_person_scenario": False,  # completes with 0 collisions
-              "test_flood_and_edge_loss": False}
+              "test_flood_and_edge_loss": False,
+              "test_frame_age_with_and_without_the_grab_thread": True}
     for name, exclusive in expect.items():
         if name in by_id:  # collected in this run
             assert _exclusive(by_id[name]) is exclusive, name
+
+
+def test_tens_of_ms_bounds_run_alone(request: pytest.FixtureRequest) -> None:
+    for item in request.session.items:
+        if item.nodeid.startswith("tests/test_edge_capture.py::"):
+            assert item.get_closest_marker("realtime").kwargs["level"] == "alone", item.nodeid
 
 
 def test_a_pure_test_takes_no_lock(request: pytest.FixtureRequest) -> None:
