@@ -201,7 +201,7 @@ class Site:
         self._wait_connected()
         # long-lived declared publishers, as the processes use them (a zenoh 1.x publisher
         # drops what it believes nobody subscribes to: the ACL must let it learn of them)
-        self._publishers: dict[tuple[int, str], zenoh.Publisher] = {}
+        self._publishers: dict[tuple[int, str], tuple[zenoh.Session, zenoh.Publisher]] = {}
         for key, role in OWNER.items():
             self.publisher(self.sessions[role], key)
         for role, key in DENIED:
@@ -209,9 +209,12 @@ class Site:
         time.sleep(0.5)
 
     def publisher(self, session: zenoh.Session, key: str) -> zenoh.Publisher:
-        if (id(session), key) not in self._publishers:
-            self._publishers[(id(session), key)] = session.declare_publisher(key)
-        return self._publishers[(id(session), key)]
+        # the entry keeps its session: a test's own session, closed and freed, could otherwise
+        # hand its id() to a later test's session, which would get the closed one's publisher
+        entry = self._publishers.get((id(session), key))
+        if entry is None or entry[0] is not session:
+            entry = self._publishers[(id(session), key)] = (session, session.declare_publisher(key))
+        return entry[1]
 
     def put(self, role: str, key: str, payload: bytes) -> None:
         self.publisher(self.sessions[role], key).put(payload)
