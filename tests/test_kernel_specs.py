@@ -529,7 +529,6 @@ def _angles():
 def _check_wrap(got, want, case):
     assert np.all(got > -np.pi) and np.all(got <= np.pi)
     np.testing.assert_array_equal(got, want)
-    np.testing.assert_allclose(got, ekf.wrap_angle(case), rtol=0, atol=1e-12)  # the numpy EKF's wrap
 
 
 WRAP = Pair(

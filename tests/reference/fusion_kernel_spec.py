@@ -14,6 +14,7 @@ import numpy as np
 
 from central_layer.association import Clusters, gated_assignment, mahalanobis_cost
 from edge_node.pose.yaw import yaw_of_map
+from schemas import geometry
 
 
 def inv2(C: np.ndarray) -> np.ndarray:
@@ -123,13 +124,12 @@ def disjoint_pairs(admissible):
 
 def cluster_yaws(yaw, wsum, yaw_var_max: float):
     """(yaw (N,), yaw_var (N,), yaw_valid (N,)) of the clusters' circular means
-    (`fusion_kernel.cluster_yaws`): yaw = atan2(ws, wc) (given) wrapped by `ekf.wrap_angle`'s
-    formula (w = mod(a + pi, 2 pi) - pi, -pi -> pi); v = 1 / wsum: yaw_var = v where finite and > 0,
-    else 1; valid where v is finite and <= yaw_var_max."""
-    w = np.mod(yaw + np.pi, 2.0 * np.pi) - np.pi
+    (`fusion_kernel.cluster_yaws`): yaw = atan2(ws, wc) (given) wrapped by the house's one wrap
+    (`schemas.geometry.wrap_angle`); v = 1 / wsum: yaw_var = v where finite and > 0, else 1; valid
+    where v is finite and <= yaw_var_max."""
     with np.errstate(divide="ignore"):
         v = 1.0 / wsum
-    return (np.where(w <= -np.pi, w + 2.0 * np.pi, w), np.where(np.isfinite(v) & (v > 0), v, 1.0),
+    return (geometry.wrap_angle(np.asarray(yaw, dtype=float)), np.where(np.isfinite(v) & (v > 0), v, 1.0),
             np.isfinite(v) & (v <= yaw_var_max))
 
 

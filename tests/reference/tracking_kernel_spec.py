@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from central_layer import ekf
+from schemas import geometry
 from central_layer.ekf import _SMALL_TURN, IV, IW, IX, IY, IYAW, STATE_DIM, ProcessNoise
 from central_layer.imm import _C_FLOOR, _EXPM_ORDER, _MU_FLOOR
 
@@ -402,10 +403,9 @@ def update_batch(xs, Ps, c, z: np.ndarray, R: np.ndarray):
 
 # ------------------------------------------------ scalar helpers and the measurement gate
 def wrap_angle(a) -> np.ndarray:
-    """Angles wrapped to (-pi, pi] as `tracking_kernel.wrap_angle`: an angle already in (-pi, pi] as
-    it is, else w = ((a + pi) mod 2 pi) - pi with -pi -> pi (`ekf.wrap_angle`)."""
-    a = np.asarray(a, dtype=float)
-    return np.where((a > -np.pi) & (a <= np.pi), a, ekf.wrap_angle(a))
+    """Angles wrapped to (-pi, pi] as `tracking_kernel.wrap_angle`, which compiles the house's one
+    wrap (`schemas.geometry.wrap_angle`: w = pi - ((pi - a) mod 2 pi), -pi -> pi)."""
+    return geometry.wrap_angle(np.asarray(a, dtype=float))
 
 
 # `tracking_kernel.yaw_gate` outcomes
