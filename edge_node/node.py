@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from edge_node.pipeline import EdgePipeline, NodeFrame
+from edge_node.pipeline import EdgeFrame, EdgePipeline
 from edge_node.sources import FrameSource, SourceFactory, real_source
 from edge_node.warmup import warm_edge
 from schemas import keys
@@ -48,8 +48,8 @@ from schemas.shell.startup import freeze_startup_objects
 log = logging.getLogger(__name__)
 
 
-def to_message(frame: NodeFrame, capture_ns: int):
-    """NodeFrame -> schemas.messages.NodeDetections (header capture stamp = oldest camera frame)."""
+def to_message(frame: EdgeFrame, capture_ns: int):
+    """EdgeFrame -> schemas.messages.NodeDetections (header capture stamp = oldest camera frame)."""
     p = frame.n_persons
     pose = np.column_stack([frame.position, frame.yaw]) if p else np.zeros((0, 3))
     pose_cov = np.zeros((p, 3, 3))

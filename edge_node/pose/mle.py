@@ -40,8 +40,8 @@ that needs only the covariance G Cov G^T of r linear functions G (r, 51) of the
 joints, like the yaw's, passes `cov_map` and the kernel does r solves with the
 factor instead of inverting it). The data terms (`quadratic_data`) and the
 start's candidate search (`start_kernel`) are compiled too; the kernels load
-from numba's on-disk cache at import (`warmup()` also touches the lazily
-loaded ones).
+from numba's on-disk cache at import (`edge_node.warmup` and `central_layer.warmup`
+also touch the lazily loaded ones).
 
 The back-projected Gaussians are ~30x longer along each ray than across, so
 the start matters: `initial_pose` slides every view's mean along its ray
@@ -58,9 +58,12 @@ import numpy as np
 from edge_node.pose import mle_kernel as _kernel
 from edge_node.pose import start_kernel as _start_kernel
 from edge_node.pose.anthropometry import BONE_RATIO, GAIT_HEIGHT_SHIFT, HEIGHT_RATIO, stride_templates
-from schemas.skeleton import BONES, L_HIP, L_SHOULDER, R_HIP, R_SHOULDER
+from schemas.skeleton import (
+    BONES, L_ANKLE, L_EAR, L_EYE, L_HIP, L_KNEE, L_SHOULDER, NOSE, NUM_JOINTS, R_ANKLE, R_EAR, R_EYE, R_HIP, R_KNEE,
+    R_SHOULDER,
+)
 
-NJ = 17
+NJ = NUM_JOINTS
 NB = len(BONES)
 _IA = np.array([a for a, _ in BONES])
 _IB = np.array([b for _, b in BONES])
@@ -432,6 +435,9 @@ def _newton_compiled(prob: _Problem, init: np.ndarray, max_iter: int, tol: float
 # The bones never join the face (joints 0-4) to the body (5-16): the Hessian is block
 # diagonal with a (15, 15) and a (36, 36) block, inverted separately.
 _FACE = 15  # 3 x 5 face joints
+# added to the Hessian's diagonal before the Laplace inverse (cost units per m^2, negligible beside
+# any data or bone term): keeps a block that is positive definite only to rounding invertible
+_LAPLACE_JITTER = 1e-12
 if any((a < 5) != (b < 5) for a, b in BONES):
     raise ImportError("edge_node.pose.mle assumes that no bone joins the face (joints 0-4) to the body")
 
@@ -449,7 +455,7 @@ def _laplace_cov(prob: _Problem, x: np.ndarray, H: np.ndarray, h_exact: np.ndarr
     if not h_exact.all():
         redo = np.flatnonzero(~h_exact)
         Hh[redo] = 0.5 * prob.select(redo).derivatives(x[redo], True)[2]
-    Hh.reshape(p, -1)[:, _FLAT_DIAG] += 1e-12
+    Hh.reshape(p, -1)[:, _FLAT_DIAG] += _LAPLACE_JITTER
     cov = np.zeros_like(Hh)
     guarded = {}
     for sl in (slice(0, _FACE), slice(_FACE, 3 * NJ)):
@@ -464,7 +470,7 @@ def _laplace_cov(prob: _Problem, x: np.ndarray, H: np.ndarray, h_exact: np.ndarr
                 except np.linalg.LinAlgError:  # not a minimum of the exact cost: the guarded Hessian
                     if i not in guarded:
                         guarded[i] = 0.5 * prob.select(np.array([i])).derivatives(x[i : i + 1], False)[2][0]
-                    blk[i] = guarded[i][sl, sl] + 1e-12 * np.eye(blk.shape[-1])
+                    blk[i] = guarded[i][sl, sl] + _LAPLACE_JITTER * np.eye(blk.shape[-1])
         cov[:, sl, sl] = np.linalg.inv(blk)
     return cov
 
@@ -524,9 +530,16 @@ def least_squares_residuals(prob_args: dict):
 # Start strategy
 # ----------------------------------------------------------------------------------------------
 
-_CENTER_JOINTS = np.array([L_SHOULDER, R_SHOULDER, L_HIP, R_HIP, 13, 14, 15, 16])
+_CENTER_JOINTS = np.array([L_SHOULDER, R_SHOULDER, L_HIP, R_HIP, L_KNEE, R_KNEE, L_ANKLE, R_ANKLE])
 _CENTER_JOINTS64 = _CENTER_JOINTS.astype(np.int64)
-_HEAD_SHOULDER = np.array([0, 1, 2, 3, 4, 5, 6])
+_HEAD_SHOULDER = np.array([NOSE, L_EYE, R_EYE, L_EAR, R_EAR, L_SHOULDER, R_SHOULDER])
+# the column start slides a joint along its (unit) ray by at most this far (m): a wrong centre
+# (a merged or missed view) moves the joints a bounded distance, not to the horizon
+_MAX_COLUMN_SLIDE = 3.0
+_RAY_XY_GUARD = 1e-6  # |d_xy|^2 floor of a near-vertical ray (a camera looking straight down)
+# statures estimated from head and shoulder heights are clipped to this range (m): beyond the
+# simulated bodies' range (`sim.skeleton.sample_bodies`, 1.45-2.05 m) a height is a detection error
+_STATURE_RANGE_M = (1.4, 2.1)
 
 
 def ray_axis(cov: np.ndarray) -> np.ndarray:
@@ -543,9 +556,9 @@ def column_points(view_mean, view_cov, view_valid, center) -> np.ndarray:
     tau = -((mu_xy - c) . d_xy) / |d_xy|^2.  Invalid joints are left as they are."""
     d = ray_axis(view_cov)
     dxy = d[..., :2]
-    den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), 1e-6)
+    den = np.maximum(np.einsum("vjk,vjk->vj", dxy, dxy), _RAY_XY_GUARD)
     tau = -np.einsum("vjk,vjk->vj", view_mean[..., :2] - center[:, None, :], dxy) / den
-    tau = np.clip(tau, -3.0, 3.0)
+    tau = np.clip(tau, -_MAX_COLUMN_SLIDE, _MAX_COLUMN_SLIDE)
     out = view_mean + tau[..., None] * d
     return np.where(view_valid[..., None], out, view_mean)
 
@@ -562,7 +575,7 @@ def stature_from_points(points: np.ndarray, valid: np.ndarray, prior: float) -> 
     hi = np.take_along_axis(zs, np.maximum(cnt // 2, 0)[:, None], 1)[:, 0]
     est = cnt > 0
     med = np.where(est, 0.5 * (np.where(est, lo, 0.0) + np.where(est, hi, 0.0)), prior)
-    return np.where(est, np.clip(med, 1.4, 2.1), prior), est
+    return np.where(est, np.clip(med, *_STATURE_RANGE_M), prior), est
 
 
 def person_centers(q: QuadraticData) -> np.ndarray:
@@ -626,29 +639,40 @@ def initial_pose(
     if p == 0:
         return np.zeros((0, NJ, 3))
     cen = person_centers(q)
-    v = view_mean.shape[0]
+    wsum, st = _start_stature(view_mean, view_cov, view_valid, view_person, cen, stature, stature_prior)
+    obs = q.observed
+    m, Ainv = _fused_means(q)
+    bl = st[:, None] * BONE_RATIO[None]
+    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2  # (P, B)
+    lv = np.zeros((p, NJ), bool) if lidar_mean is None else np.asarray(lidar_valid, dtype=bool) & ~(wsum > 0)
+    lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
+    d = ray_axis(view_cov) if view_mean.shape[0] else np.zeros((0, NJ, 3))  # (V, 17, 3)
+    args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
+    return _best_candidate_compiled(*args)
+
+
+def _start_stature(view_mean, view_cov, view_valid, view_person, cen, stature, stature_prior):
+    """Step 1 of `initial_pose`: the valid views per joint wsum (P, 17) and the statures (P,), given
+    or estimated from the head and shoulders of the views' column start at the centres cen (P, 2)."""
+    p, v = cen.shape[0], view_mean.shape[0]
     onehot = np.zeros((p, v))
     onehot[view_person, np.arange(v)] = 1.0
     wv = view_valid.astype(float)
     wsum = onehot @ wv  # (P, 17)
-    seen = wsum > 0
-    if stature is None:
-        col = column_points(view_mean, view_cov, view_valid, cen[view_person]) if v else view_mean
-        pts = np.einsum("pv,vjk->pjk", onehot, col * wv[..., None]) / np.maximum(wsum, 1e-300)[..., None]
-        st, _ = stature_from_points(pts, seen, stature_prior)
-    else:
-        st = np.broadcast_to(np.asarray(stature, dtype=float), (p,)).astype(float)
+    if stature is not None:
+        return wsum, np.broadcast_to(np.asarray(stature, dtype=float), (p,)).astype(float)
+    col = column_points(view_mean, view_cov, view_valid, cen[view_person]) if v else view_mean
+    pts = np.einsum("pv,vjk->pjk", onehot, col * wv[..., None]) / np.maximum(wsum, 1e-300)[..., None]
+    st, _ = stature_from_points(pts, wsum > 0, stature_prior)
+    return wsum, st
+
+
+def _fused_means(q: QuadraticData) -> tuple[np.ndarray, np.ndarray]:
+    """The information-fused joint means m = A^-1 b (P, 17, 3) and A^-1 (P, 17, 3, 3) (identity
+    where a joint is unobserved, m there 0)."""
     obs = q.observed
-    A = np.where(obs[..., None, None], q.A, _EYE3)
-    Ainv = _inv3(A)
-    m = np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0]  # fused means (P, 17, 3)
-    bl = st[:, None] * BONE_RATIO[None]
-    w = 1.0 / np.maximum(bone_sigma_frac * bl, bone_sigma_min) ** 2  # (P, B)
-    lv = np.zeros((p, NJ), bool) if lidar_mean is None else np.asarray(lidar_valid, dtype=bool) & ~seen
-    lm = np.zeros((p, NJ, 3)) if lidar_mean is None else np.asarray(lidar_mean, dtype=float)
-    d = ray_axis(view_cov) if v else np.zeros((0, NJ, 3))  # (V, 17, 3)
-    args = (cen, st, view_mean, d, view_valid, view_person, wsum, lm, lv, m, ray_axis(Ainv), obs, q.A, w, n_yaw)
-    return _best_candidate_compiled(*args)
+    Ainv = _inv3(np.where(obs[..., None, None], q.A, _EYE3))
+    return np.matmul(Ainv, np.where(obs[..., None], q.b, 0.0)[..., None])[..., 0], Ainv
 
 
 _TEMPLATES = np.ascontiguousarray(stride_templates())  # start body shapes (G, 17, 3), units of stature
@@ -676,18 +700,3 @@ def _best_candidate_compiled(cen, st, view_mean, d, view_valid, view_person, wsu
         c(cen, dtype=float), c(st, dtype=float), _TEMPLATES, cs, sn, c(view_mean), c(d), c(view_valid),
         c(view_person), c(wsum, dtype=float), c(lm), c(lv), c(m), c(axis), c(obs), c(A), BONE_RATIO, _IA64, _IB64,
         c(w), _STEPS_CHILD, _STEPS_PARENT, _STEPS_BONE, _STEPS_PTR)
-
-
-def warmup() -> None:
-    """Run one small synthetic person through `initial_pose` and `refine_poses`, so that every
-    compiled kernel is loaded from numba's cache (or compiled) before the first real frame.
-    For process start (the shells call it); the result is discarded."""
-    from edge_node.pose.anthropometry import template_pose
-
-    joints = template_pose(np.array([1.75]), np.zeros((1, 2)), np.zeros(1))  # (1, 17, 3)
-    cov = np.broadcast_to(np.diag([0.3, 0.03, 0.03]) ** 2, (1, NJ, 3, 3)).copy()
-    valid = np.ones((1, NJ), bool)
-    vp = np.zeros(1, np.int64)
-    init = initial_pose(joints, cov, valid, vp, 1, joints, cov, valid)
-    bl = 1.75 * BONE_RATIO[None]
-    refine_poses(joints, cov, valid, vp, 1, joints, cov, valid, bl, 0.05 * bl, init)
