@@ -35,7 +35,7 @@ import numpy as np
 
 from central_layer.coverage import CoverageGuard, CoverageMap
 from central_layer.delay_compensation import robot_pose_at
-from central_layer.perception_node import PerceptionLoop
+from central_layer.perception_node import PerceptionLoop, person_position_std
 from central_layer.planning.planner import Planner
 from central_layer.tracker import TrackSet
 from central_layer.warmup import warm_central
@@ -228,14 +228,6 @@ def _coverage_guard(site) -> CoverageGuard | None:
     if not cfg.enabled:
         return None
     return CoverageGuard(CoverageMap.from_site(site), cfg, site.robot.length_m, site.robot.width_m)
-
-
-def person_position_std(ts) -> np.ndarray:
-    """Position standard deviation [m] of the planner's people (confirmed PERSON tracks, the rows of
-    ``PerceptionLoop.humans``): sqrt of the larger of the track's x and y variances. ``(H,)``."""
-    m = ts.confirmed & (ts.track_class == 0)
-    cov = np.asarray(ts.cov, float)[m]
-    return np.sqrt(np.maximum(np.maximum(cov[:, 0, 0], cov[:, 1, 1]), 0.0)) if len(cov) else np.zeros(0)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 tracks follow the sim's truth, and the same for a fresh central layer re-run
 on the recording's detections.
 
-Scoring (``score_recording``), the delay benchmark's (``bench.delay.Score``):
+Scoring (``score_recording``), the delay benchmark's (``central_layer.track_score.Score``):
 at every recorded ``Tracks`` (confirmed person tracks, state at its
 ``stamp_ns``) the true people at that stamp, linearly interpolated between
 the two ``WorldTruth`` samples around it (ids present in both), matched by
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.delay import Score
+from central_layer.track_score import Score
 from recorder.replay import replay
 from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
 from schemas.bus import Bus
@@ -67,7 +67,7 @@ def truth_at(stamps: np.ndarray, people: list[dict[int, np.ndarray]], t_ns: int,
 
 
 class _Persons:
-    """The confirmed person tracks of a Tracks message, as bench.delay.Score reads them."""
+    """The confirmed person tracks of a Tracks message, as central_layer.track_score.Score reads them."""
 
     def __init__(self, tracks: Tracks) -> None:
         keep = (tracks.track_class == Tracks.PERSON) & tracks.confirmed
