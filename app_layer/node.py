@@ -61,8 +61,7 @@ from app_layer.drivers import make_driver
 from app_layer.drivers.base import Driver, DriverError, Feedback
 from app_layer.separation import SeparationCap, SeparationMonitor
 from app_layer.watchdog import BridgeController, Mode
-from schemas import keys
-from schemas import kinematics
+from schemas import keys, kinematics
 from schemas.bus import Bus
 from schemas.errors import ConfigError
 from schemas.messages import Header, Health, PlanCommand, RobotState, Tracks

@@ -59,8 +59,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.geometry import rect_point_closest
 from schemas.config.separation import SeparationConfig
+from schemas.geometry import rect_point_closest
 
 PERSON = 0  # Tracks.PERSON
 STANDSTILL_MPS = 0.02  # below this measured CG speed the direction of travel is unknown

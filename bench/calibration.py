@@ -27,8 +27,8 @@ from edge_node.calibration.intrinsics import BoardSpec, calibrate
 from edge_node.calibration.site_text import merge_camera
 from edge_node.camera import CameraGeometry
 from schemas.config import load_site
+from schemas.geometry import hallway_rects
 from sim.calibration_views import board_views, floor_markers_image
-from sim.lidar import hallway_rects
 
 DEFAULT_SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
 BOARD = BoardSpec((9, 6), 0.06, 0.045, "DICT_5X5_100")

@@ -30,11 +30,19 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import Progress, write_json
 from bench.closed_loop import DEFAULT_SITE, MethodSpec, PlanningSetup, episode_metrics, parse_floats, run_episode
+from bench.common import Progress, write_json
 from central_layer.planning.metrics import clearance_series, contact_events
-from sim.crowds import (ETH_CSV, ETH_FREE_SPACE, ETH_GOAL, ETH_START, FreeSpaceError, blind_walkers, crowd_windows,
-                        free_space_override)
+from sim.crowds import (
+    ETH_CSV,
+    ETH_FREE_SPACE,
+    ETH_GOAL,
+    ETH_START,
+    FreeSpaceError,
+    blind_walkers,
+    crowd_windows,
+    free_space_override,
+)
 from sim.ped_replay import PedestrianReplay, ReplayFileError, _dt_rec, read_pedestrian_csv, tracks_window
 
 DEFAULT_METHODS = "proposed,proposed:nofilter,proposed:nofilter:monitor,mpc_pf,sfm"

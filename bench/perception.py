@@ -53,9 +53,10 @@ from edge_node.pipeline import EdgeFrame, EdgePipeline
 from edge_node.pose.yaw import torso_yaw
 from schemas.config import load_site
 from schemas.config.site import SiteConfig
+from schemas.geometry import hallway_rects
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 from sim.walkers import WalkRecording, record_walk
 
 MATCH_GATE_M = 1.0

@@ -64,8 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.closed_loop import (DEFAULT_SITE, MethodSpec, PlanningSetup, parse_floats, run_episode, run_runs,
-                               summary)
+from bench.closed_loop import DEFAULT_SITE, MethodSpec, PlanningSetup, parse_floats, run_episode, run_runs, summary
 from bench.common import Progress, json_safe, write_json
 from central_layer.perception_node import PerceptionLoop
 from central_layer.planning.planner import METHODS

@@ -30,14 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from central_layer.frames import NodeFrame
-from schemas import kinematics
 from central_layer.planning.planner import Planner
 from central_layer.tracker import Tracker, fusion_params
 from edge_node.pipeline import EdgePipeline
+from schemas import kinematics
 from schemas.config import load_site
+from schemas.geometry import hallway_rects
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 from sim.walkers import Walkers
 
 SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"

@@ -21,9 +21,10 @@ import numpy as np
 from edge_node.pipeline import EdgePipeline
 from edge_node.pose import mle
 from schemas.config import load_site
+from schemas.geometry import hallway_rects
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 from sim.walkers import Walkers
 
 SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"

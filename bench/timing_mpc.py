@@ -14,16 +14,16 @@ import time
 
 import numpy as np
 
-from schemas.geometry import HallwayGeometry
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField
 from central_layer.planning.reference import Route
 from central_layer.planning.safety import BrakingSafetyFilter
-from schemas.config.safety import SafetyConfig
 from schemas.config.planning import MPCConfig, PSFieldConfig, RobotConfig
+from schemas.config.safety import SafetyConfig
 from schemas.config.world import HallwayConfig
-from sim.scenarios import ROBOT_START, GOAL_1, GOAL_2
+from schemas.geometry import HallwayGeometry
+from sim.scenarios import GOAL_1, GOAL_2, ROBOT_START
 
 CASES = (2, 6, 12, 24)
 SAFETY_CASES = (6, 24)

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.geometry import wrap_angle  # the one wrap to (-pi, pi]; `ekf.wrap_angle` for the models' users
+from schemas.geometry import wrap_angle
 
 STATE_DIM = 5
 IX, IY, IYAW, IV, IW = 0, 1, 2, 3, 4

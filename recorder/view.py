@@ -18,6 +18,7 @@ import collections
 import logging
 import threading
 import time
+
 from recorder.visual import TOPICS, VisualChannels
 from schemas import keys
 from schemas.bus import Bus

@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import math
 
-from schemas.shell.site_args import env_overrides
 from schemas.config import SiteConfig, load_site
 from schemas.errors import ConfigError
+from schemas.shell.site_args import env_overrides
 
 
 def summary(site: SiteConfig) -> str:

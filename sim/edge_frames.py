@@ -12,9 +12,10 @@ import numpy as np
 from central_layer.frames import NodeFrame
 from edge_node.pipeline import EdgePipeline
 from schemas.config import load_site
+from schemas.geometry import hallway_rects
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 from sim.skeleton import advance_phase, pose_joints, sample_bodies
 from sim.truth_world import World
 

@@ -23,10 +23,11 @@ from edge_node.sources import FrameSet
 from schemas import keys
 from schemas.config.sensors import NodeConfig
 from schemas.config.site import SiteConfig
+from schemas.geometry import hallway_rects
 from schemas.messages import WorldTruth
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 
 NS_TO_S = 1e-9
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from schemas.geometry import HallwayGeometry
 from schemas.config.world import HallwayConfig
+from schemas.geometry import HallwayGeometry
 
 
 def hallway_geometry(cfg: HallwayConfig | None = None) -> HallwayGeometry:

@@ -24,7 +24,6 @@ import numpy as np
 
 from edge_node.lidar.scan import LidarScan
 from schemas.config.sensors import LidarConfig
-from schemas.geometry import hallway_rects  # noqa: F401  (sim.lidar.hallway_rects: the free space for SimLidar's users)
 from sim.detector_noise import SimFrame
 from sim.skeleton import body_capsules, segment_distance
 

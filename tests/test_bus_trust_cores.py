@@ -14,10 +14,10 @@ from app_layer import command_gate as cg
 from app_layer.watchdog import BridgeController
 from central_layer import plausibility as pl
 from central_layer.perception_node import PerceptionLoop
-from schemas.geometry import HallwayGeometry
 from schemas import signing
 from schemas.config import load_site
 from schemas.config.bridge import BridgeConfig
+from schemas.geometry import HallwayGeometry
 from tests.conftest import REPO
 from tests.test_cl_node import _detections
 

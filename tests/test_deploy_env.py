@@ -11,9 +11,9 @@ import uuid
 
 import pytest
 
+from schemas.errors import ConfigError
 from schemas.shell.sd_notify import Notifier
 from schemas.shell.site_args import add_site_arguments, env_overrides, site_from_args
-from schemas.errors import ConfigError
 from tests.test_deploy_files import DEPLOY
 
 SITE = str(DEPLOY / "site.toml")

@@ -7,10 +7,11 @@ from edge_node.node import to_message
 from edge_node.pipeline import EdgePipeline
 from schemas.codec import decode, encode
 from schemas.config import load_site
+from schemas.geometry import hallway_rects
 from schemas.messages import NodeDetections
 from sim.camera import VirtualCamera
 from sim.detector_noise import SimFrame, SimKeypointDetector
-from sim.lidar import SimLidar, hallway_rects
+from sim.lidar import SimLidar
 from sim.walkers import Walkers
 
 SITE = "deploy/site.toml"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from bench.planner import PlanningSetup, main, run_episode
-from schemas import kinematics as kin
 from central_layer.planning.mpc import MPCSolution
 from central_layer.planning.planner import Planner, PlannerInputError
+from schemas import kinematics as kin
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
 from schemas.geometry import rect_point_distance

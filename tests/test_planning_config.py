@@ -7,9 +7,9 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from schemas.geometry import HallwayGeometry
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
+from schemas.geometry import HallwayGeometry
 
 
 def test_paper_defaults():

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from schemas import kinematics as kin
-from schemas.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.metrics import clearance_series, collision_count, path_irregularity, run_metrics
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.reference import Route
+from schemas import kinematics as kin
 from schemas.config.planning import MPCConfig, OSQPSettings, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
+from schemas.geometry import HallwayGeometry, rect_point_distance
 from tests.reference import qp_kernel_spec as qp_spec
 
 L_F = L_R = 1.2

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from central_layer.planning import qp_kernel
-from schemas.geometry import HallwayGeometry, footprint_border_points
 from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF, SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.reference import Route
 from schemas.config.planning import MPCConfig, OSQPSettings, PSFieldConfig, RobotConfig
 from schemas.config.world import HallwayConfig
+from schemas.geometry import HallwayGeometry, footprint_border_points
 from tests.reference import qp_kernel_spec as spec
 
 

@@ -11,16 +11,24 @@ import pytest
 
 from bench import crowd
 from bench.planner import MethodSpec, PlanningSetup, run_episode
-from schemas import kinematics as kin
 from central_layer.planning.metrics import clearance_series, contact_events, run_metrics
 from central_layer.planning.planner import Planner
 from central_layer.planning.safety import BrakingSafetyFilter
+from schemas import kinematics as kin
 from schemas.config import load_site
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.errors import ConfigError
-from sim.crowds import (ETH_CSV, ETH_FREE_SPACE, ETH_GOAL, ETH_START, FreeSpaceError, crowd_windows,
-                        free_space_override, parse_free_space)
+from sim.crowds import (
+    ETH_CSV,
+    ETH_FREE_SPACE,
+    ETH_GOAL,
+    ETH_START,
+    FreeSpaceError,
+    crowd_windows,
+    free_space_override,
+    parse_free_space,
+)
 from sim.hallway import hallway_geometry
 from sim.ped_replay import PedestrianReplay, read_pedestrian_csv, tracks_window
 from sim.scenarios import scenario

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from central_layer.coverage import CoverageMap
-from schemas.geometry import footprint_border_points, to_world
 from sapcope.system import LocalSystem
+from schemas.geometry import footprint_border_points, to_world
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.integration

@@ -43,7 +43,8 @@ is used only if its constraint violation is within ``osqp.accept_prim_res``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 import scipy.sparse as sp
@@ -54,7 +55,7 @@ from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
 from central_layer.planning.qp_layout import QPLayout, SparsityPattern
 from schemas import kinematics as kin
 from schemas.config.planning import MPCConfig, RobotConfig
-from schemas.geometry import HallwayGeometry, wrap_angle, footprint_border_points, footprint_corners_body
+from schemas.geometry import HallwayGeometry, footprint_border_points, footprint_corners_body, wrap_angle
 
 # OSQP's infinity (OSQP_INFTY): a bound at or beyond it is no bound.
 INF = 1e30

@@ -34,8 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas import kinematics as kin
-from schemas.geometry import HallwayGeometry, rect_point_distance
 from central_layer.planning.mpc import SocialMPC
 from central_layer.planning.prediction import predict_cvtr
 from central_layer.planning.ps_field import PersonalSpaceField, SymmetricField
@@ -43,9 +41,11 @@ from central_layer.planning.recovery import WedgeRecovery, wedged
 from central_layer.planning.reference import Route
 from central_layer.planning.safety import BrakingSafetyFilter, SafetyDecision
 from central_layer.planning.sfm import SocialForcePlanner
+from schemas import kinematics as kin
 from schemas.config.planning import BaselinesConfig, MPCConfig, PSFieldConfig, RobotConfig
 from schemas.config.safety import SafetyConfig
 from schemas.config.world import HallwayConfig
+from schemas.geometry import HallwayGeometry, rect_point_distance
 
 METHODS = ("proposed", "mpc_pf", "sfm")
 # A wedged bed waits at most this many recovery.stuck_time_s for people near it before backing out.

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.geometry import HallwayGeometry, footprint_corners_body, rect_point_distance, to_world
 from schemas.config.planning import RecoveryConfig
+from schemas.geometry import HallwayGeometry, footprint_corners_body, rect_point_distance, to_world
 
 # The pulled-back reference counts as reached this close (along the route) to its target [m].
 _REACHED_TOL_M = 0.15

@@ -15,7 +15,6 @@ import numpy as np
 
 from schemas.geometry import wrap_angle
 
-
 # Consecutive waypoints closer than this [m] make a zero-length segment (no heading).
 _MIN_SEGMENT_M = 1e-6
 # A corner turning by less than this [rad] is straight: no fillet arc.

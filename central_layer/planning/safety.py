@@ -42,8 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas import kinematics as kin
 from central_layer.planning import safety_kernel
+from schemas import kinematics as kin
 from schemas.config.planning import RobotConfig
 from schemas.config.safety import SafetyConfig
 

@@ -14,10 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from schemas import kinematics as kin
-from schemas.geometry import HallwayGeometry, wrap_angle, footprint_border_points, rect_point_closest, to_world
 from schemas.config.planning import MPCConfig, RobotConfig, SFMConfig
+from schemas.geometry import HallwayGeometry, footprint_border_points, rect_point_closest, to_world, wrap_angle
 from schemas.social_force import elliptic_repulsion, view_weight, wall_repulsion
-
 
 # The SFM robot baseline's numbers (not in Helbing & Molnar 1995; chosen for the bed):
 # spacing [m] of the footprint border points whose wall distances push the bed
