@@ -13,10 +13,12 @@ accuracy, misses, false detections, yaw flips; not the camera pipeline, see belo
 delayed by ``--delay-ms`` (100) + N(0, ``--jitter-ms``^2) (20 % of the delay, as in the paper's
 delay experiment), and the site's ``PerceptionLoop`` (the delay-aware tracker ``sapcope central``
 runs: fusion, IMM tracking, out-of-order re-filtering, extrapolation to the plan time) gives the
-planner its people and their position sd. The node-level model, not the full edge pipeline
-(``sim.edge_frames``): that costs about 15 ms of CPU per node frame (4 people, measured on the
-shared machine under load), some 14 min of CPU for the perceived table's ~54 000 node frames on
-top of the planners, beyond the ~20 min the whole table may take here. The episode records and scores the true people.
+planner its people and their position sd. ``perceived_edge``: the same, but the frames come from
+the full simulated edge pipeline of the site's nodes (``sim.edge_frames.EdgeNodes``: virtual
+cameras with the simulated detector, LiDAR, back-projection, pose MLE and yaw, as every edge node
+in sim mode runs them; the nodes capture together at 10 Hz, each frame arrives after 30 ms of edge
+processing plus the delay); it costs some 5-15 ms of CPU per node frame. The episode records and
+scores the true people.
 
 Protocol (``--protocol``): ``ours`` (default) drives every scenario to goal 2 at the site's
 ``mpc.v_ref`` (0.55 m/s), the table as before; ``paper`` as the paper ran it: 2p and 4p end at
@@ -72,6 +74,7 @@ from schemas.config import load_site
 from schemas.config.planning import RobotConfig
 from schemas.geometry import footprint_corners_body, to_world
 from sim.crowds import FreeSpaceError, free_space_override
+from sim.edge_frames import EdgeNodes
 from sim.hallway import draw_hallway, hallway_geometry
 from sim.node_detections import jitter_s
 from sim.ped_replay import PedestrianReplay, ReplayFileError, read_pedestrian_csv
@@ -138,7 +141,7 @@ def _plot_compute(path: Path, solve: dict) -> None:
     plt.close(fig)
 
 
-INPUTS = ("truth", "perceived")
+INPUTS = ("truth", "perceived", "perceived_edge")
 PROTOCOLS = ("ours", "paper")
 # The paper's protocol: the 2- and 4-person runs end at goal 1 (about 12 m from the start), the
 # 6-person run at goal 2 (about 21 m): how many of the scenario's goals the bed drives to.
@@ -154,6 +157,8 @@ DEFAULT_DELAY_MS = 100.0
 # Offset of the perception's seed (node phases, detection noise, delays) from the run's seed,
 # so it draws independently of the people and the plant of the same run.
 PERCEPTION_SEED_OFFSET = 104729
+# Offset of the edge nodes' seed (bodies, gait phases, camera and LiDAR noise) from the run's seed.
+EDGE_SEED_OFFSET = 130363
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="sfm,mpc_pf,proposed", help=f"comma list from {','.join(METHODS)}")
     p.add_argument("--input", default="truth", dest="inputs",
                    help="who feeds the planners, comma list: truth (the true people) and/or perceived "
-                   "(the central layer's confirmed tracks of simulated node detections; sim.perceived_people)")
+                   "(the central layer's confirmed tracks of simulated node detections; sim.perceived_people) "
+                   "and/or perceived_edge (the same, the nodes' frames from the full simulated edge pipeline)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="ours",
                    help="ours: every scenario to goal 2 at the site's mpc.v_ref; paper: 2p/4p to goal 1, 6p to "
                    f"goal 2, at mpc.v_ref = {PAPER_V_REF_M_S} m/s (a --set mpc.v_ref=... still wins)")
@@ -235,12 +241,16 @@ def _scenario_cases(args, geom) -> list:
     return cases
 
 
-def _perceived(case, site, delay_ms: float, jitter_ms: float | None):
-    """The case with its people seen through the site's central-layer perception (sim.perceived_people)."""
+def _perceived(case, site, delay_ms: float, jitter_ms: float | None, edge: bool):
+    """The case with its people seen through the site's central-layer perception (sim.perceived_people),
+    fed by the node-level detection model or, with ``edge``, by the site's nodes' full edge pipeline."""
     def perceived_case(seed):
         people, start, wps, H, ids, tl = case(seed)
+        nodes = (EdgeNodes(site, people.ids.size, np.random.default_rng(seed + EDGE_SEED_OFFSET))
+                 if edge else None)
         seen = PerceivedPeople(people, PerceptionLoop(site, "delay_aware"), delay_s=delay_ms / 1000.0,
-                               jitter_s=jitter_s(delay_ms, jitter_ms=jitter_ms), seed=seed + PERCEPTION_SEED_OFFSET)
+                               jitter_s=jitter_s(delay_ms, jitter_ms=jitter_ms), seed=seed + PERCEPTION_SEED_OFFSET,
+                               edge=nodes)
         return seen, start, wps, H, ids, tl
 
     return perceived_case
@@ -252,8 +262,8 @@ def _configure(args):
     bad = [x for x in inputs if x not in INPUTS]
     if bad or not inputs:
         raise _UsageError(f"--input {args.inputs!r}: choose one or more of {', '.join(INPUTS)}")
-    if "perceived" in inputs and args.pedestrians is not None:
-        raise _UsageError("--input perceived needs the built-in hallway's nodes: not with --pedestrians")
+    if any(x != "truth" for x in inputs) and args.pedestrians is not None:
+        raise _UsageError("--input perceived/perceived_edge needs the built-in hallway's nodes: not with --pedestrians")
     overrides = ([f"mpc.v_ref={PAPER_V_REF_M_S}"] if args.protocol == "paper" else []) + list(args.overrides)
     if args.free_space:
         try:
@@ -262,7 +272,7 @@ def _configure(args):
             raise _UsageError(str(e)) from None
     setup = PlanningSetup.from_site(args.site, overrides)
     specs = [MethodSpec.parse(m.strip(), setup) for m in args.methods.split(",") if m.strip()]
-    site = load_site(args.site, overrides) if "perceived" in inputs else None
+    site = load_site(args.site, overrides) if any(x != "truth" for x in inputs) else None
     return setup, specs, inputs, site
 
 
@@ -297,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     rows, solve_all = [], {}
     for name, base_case in cases:
         for inp in inputs:
-            case = base_case if inp == "truth" else _perceived(base_case, site, args.delay_ms, args.jitter_ms)
+            case = (base_case if inp == "truth" else
+                    _perceived(base_case, site, args.delay_ms, args.jitter_ms, edge=inp == "perceived_edge"))
             tag = "" if inp == "truth" else f"_{inp}"
             first = {}
             for spec in specs:
@@ -321,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_plots:
         _plot_compute(args.json.with_name(f"{args.json.stem}_compute.png"), solve_all)
     for row in rows:
-        print(f"{row['scenario']:>6} {row['method']:>9} {row['input']:>9}: success {row['successes']}/{row['runs']} "
+        print(f"{row['scenario']:>6} {row['method']:>9} {row['input']:>14}: success {row['successes']}/{row['runs']} "
               f"coll {row['collisions']} moving {row['moving_contacts']} avoidable {row['avoidable_contacts']} clear {row['clearance_mean_m']:.3f}+-{row['clearance_std_m']:.3f} m "
               f"time {row['time_mean_s']:.1f} s dist {row['distance_mean_m']:.2f} m "
               f"solve p50 {row['solve_ms_p50']:.2f} ms")

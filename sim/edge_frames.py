@@ -22,6 +22,48 @@ from sim.truth_world import World
 DEFAULT_SITE = Path(__file__).resolve().parent.parent / "deploy" / "site.toml"
 
 
+class EdgeNodes:
+    """Every node of ``site`` as the edge node in sim mode runs it: virtual cameras with the
+    reference detector noise (`sim.detector_noise`), the node's LiDAR (`sim.lidar`) and its
+    pipeline (`edge_node.pipeline.EdgePipeline`, with LiDAR), rendering people of P
+    anthropometric bodies (`sim.skeleton`) with a walking gait.
+
+    ``rng`` draws the bodies, the gait phases, then every camera's and LiDAR's noise, in that
+    order (the order `edge_frames` has always drawn them in).
+    """
+
+    def __init__(self, site, n_people: int, rng: np.random.Generator) -> None:
+        rects = hallway_rects(site.hallway)
+        self.n_people = int(n_people)
+        self.body = sample_bodies(self.n_people, rng)
+        self.phase = rng.uniform(0, 2 * np.pi, self.n_people)
+        self.sensors = []
+        for node in site.nodes:
+            dets = [SimKeypointDetector(VirtualCamera(c), site.perception.sim_noise, rng) for c in node.cameras]
+            lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
+            self.sensors.append((node, EdgePipeline(node, site.perception, rects), dets, lidar))
+
+    def capture(self, t: float, pos: np.ndarray, yaw: np.ndarray, speed: np.ndarray,
+                here: np.ndarray) -> list[tuple[str, object]]:
+        """Every node's frame of the people at time ``t`` [s]: ``pos`` (P, 2), ``yaw`` (P,), ``speed``
+        (P,) of all P people, ``here`` (P,) bool the ones present -> [(node id, EdgeFrame)], in
+        the site's node order (cameras triggered together)."""
+        joints = pose_joints(np.where(here[:, None], pos, 0.0), np.where(here, yaw, 0.0), speed, self.phase,
+                             self.body)
+        frame = SimFrame(joints=joints[here], person_id=np.flatnonzero(here).astype(np.int64),
+                         stature=self.body.stature[here])
+        out = []
+        for node, pipe, dets, lidar in self.sensors:
+            d2 = [d.detect(frame, t) for d in dets]
+            scan = lidar.scan(frame, t) if lidar is not None else None
+            out.append((node.id, pipe.process(d2, scan, use_lidar=True)))
+        return out
+
+    def walk(self, speed: np.ndarray, dt: float) -> None:
+        """Advance the gait phases by ``dt`` [s] at ``speed`` (P,) [m/s]."""
+        self.phase = advance_phase(self.phase, speed, self.body, dt)
+
+
 def edge_frames(
     world: World,
     site=None,
@@ -30,28 +72,15 @@ def edge_frames(
     clock_offsets_s: dict[str, float] | None = None,
     proc_latency_s: float = 0.03,
 ) -> list[NodeFrame]:
-    """Node frames from the full simulated edge pipeline (EDGE's cores), cameras triggered together.
+    """Node frames from the full simulated edge pipeline (`EdgeNodes`), cameras triggered together.
 
-    The world's people get anthropometric bodies and a walking gait
-    (`sim.skeleton`), every node's virtual cameras and LiDAR render them with the
-    reference detector noise (`sim.detector_noise`, `sim.lidar`) and the node's
-    pipeline (`edge_node.pipeline.EdgePipeline`, with LiDAR) estimates the
-    poses; the frames carry the per-view Gaussians, so the CL fuses them by
-    multi-view MLE. `arrival` = capture + `proc_latency_s`.
+    The frames carry the per-view Gaussians, so the CL fuses them by multi-view MLE.
+    `arrival` = capture + `proc_latency_s`.
     """
     if site is None:
         site = load_site(DEFAULT_SITE)
-    rng = np.random.default_rng(seed)
     offsets = clock_offsets_s or {}
-    rects = hallway_rects(site.hallway)
-    P = world.position.shape[1]
-    body = sample_bodies(P, rng)
-    phase = rng.uniform(0, 2 * np.pi, P)
-    sensors = []
-    for node in site.nodes:
-        dets = [SimKeypointDetector(VirtualCamera(c), site.perception.sim_noise, rng) for c in node.cameras]
-        lidar = SimLidar(node.lidar, rects, rng) if node.lidar is not None else None
-        sensors.append((node, EdgePipeline(node, site.perception, rects), dets, lidar))
+    nodes = EdgeNodes(site, world.position.shape[1], np.random.default_rng(seed))
     out = []
     period = 1.0 / rate_hz
     t = float(world.t[0])
@@ -60,14 +89,8 @@ def edge_frames(
         k = int(round((t - world.t[0]) / (world.t[1] - world.t[0])))
         speed = np.nan_to_num(np.linalg.norm(world.velocity[min(k, len(world.t) - 1)], axis=1))
         here = np.isfinite(pos[:, 0]) & np.isfinite(yaw)  # recorded people are absent (NaN) at times
-        joints = pose_joints(np.where(here[:, None], pos, 0.0), np.where(here, yaw, 0.0), speed, phase, body)
-        frame = SimFrame(joints=joints[here], person_id=np.flatnonzero(here).astype(np.int64),
-                         stature=body.stature[here])
-        for node, pipe, dets, lidar in sensors:
-            d2 = [d.detect(frame, t) for d in dets]
-            scan = lidar.scan(frame, t) if lidar is not None else None
-            ef = pipe.process(d2, scan, use_lidar=True)
-            out.append(NodeFrame.from_fields(ef, t + offsets.get(node.id, 0.0), t + proc_latency_s))
-        phase = advance_phase(phase, speed, body, period)
+        for node_id, ef in nodes.capture(t, pos, yaw, speed, here):
+            out.append(NodeFrame.from_fields(ef, t + offsets.get(node_id, 0.0), t + proc_latency_s))
+        nodes.walk(speed, period)
         t += period
     return out

@@ -13,6 +13,11 @@ builds it). `observe()` is what the planner of `sapcope central` gets at that ti
 confirmed person tracks extrapolated to it (`PerceptionLoop.humans`) and their position sd.
 `truth()` stays the true people (what the bench records and scores).
 
+With ``edge`` (an `sim.edge_frames.EdgeNodes` of the site) the frames come instead from the full
+simulated edge pipeline every edge node in sim mode runs (virtual cameras, simulated detector,
+LiDAR, back-projection, pose MLE, yaw): the site's nodes capture together at the camera rate
+(one random phase), each frame arrives after the edge processing latency plus the network delay.
+
 Not modelled here: the wire (frames go to the tracker as `NodeFrame`s, so the plausibility
 screens of `PerceptionLoop.on_detections` and the codec are not in the loop), and the bed
 itself as a detection (the planner is given the bed's true pose, as the bench always did).
@@ -24,6 +29,7 @@ import numpy as np
 
 from central_layer.frames import PERSON, NodeFrame
 from central_layer.perception_node import PerceptionLoop, person_position_std
+from sim.edge_frames import EdgeNodes
 from sim.node_detections import NODES, NodeSpec, NoiseModel, node_frame
 
 # Capture times within this of a plant step (s) fall on it (float round-off of the step sum).
@@ -34,10 +40,12 @@ class PerceivedPeople:
     """The people of ``people`` seen through simulated nodes, the network and ``loop`` (see module docstring).
 
     ``delay_s``, ``jitter_s``: the network delay's mean and sd [s]; ``seed``: the nodes' phases,
-    their detection noise and the delays."""
+    their detection noise and the delays; ``edge``: the site's nodes through the edge pipeline
+    instead of the node-level model of ``nodes`` (see module docstring)."""
 
     def __init__(self, people, loop: PerceptionLoop, *, delay_s: float, jitter_s: float, seed: int,
-                 nodes: tuple[NodeSpec, ...] = NODES, noise: NoiseModel = NoiseModel()) -> None:
+                 nodes: tuple[NodeSpec, ...] = NODES, noise: NoiseModel = NoiseModel(),
+                 edge: EdgeNodes | None = None) -> None:
         self.people = people
         self.loop = loop
         self.nodes = nodes
@@ -47,6 +55,9 @@ class PerceivedPeople:
         self.rng = np.random.default_rng(seed)
         self.period_s = 1.0 / noise.rate_hz
         self.next_capture = {n.node_id: float(self.rng.uniform(0.0, self.period_s)) for n in nodes}
+        self.edge = edge
+        # the edge nodes' common capture phase (drawn only with edge: the node-level stream stays as it was)
+        self.next_edge_capture = float(self.rng.uniform(0.0, self.period_s)) if edge is not None else 0.0
         self.t = 0.0
         self.pending: list[NodeFrame] = []  # captured, not yet arrived at the central layer
         self._seen_at: float | None = None
@@ -57,16 +68,40 @@ class PerceivedPeople:
         """Advance the true people by ``dt`` [s], then let every node whose capture time has come capture."""
         self.people.step(dt, robot_pose, robot_size, robot_velocity)
         self.t += dt
-        _, st = self.people.observe()
+        ids, st = self.people.observe()
+        if self.edge is not None:
+            self._edge_capture(ids, st, dt)
+            return
         for spec in self.nodes:
             if self.next_capture[spec.node_id] > self.t + _STEP_EPS_S:
                 continue
             while self.next_capture[spec.node_id] <= self.t + _STEP_EPS_S:
                 self.next_capture[spec.node_id] += self.period_s
             frame = node_frame(spec, self.t, st[:, :2], st[:, 2], self.noise, self.rng)
-            d = max(0.0, self.delay_s + self.rng.normal(0.0, self.jitter_s)) if self.jitter_s > 0 else self.delay_s
-            self.pending.append(frame.with_times(arrival=frame.arrival + d))
-            self.frames_sent += 1
+            self._send(frame)
+
+    def _edge_capture(self, ids: np.ndarray, st: np.ndarray, dt: float) -> None:
+        """The site's nodes through the edge pipeline, when their (common) capture time has come."""
+        P = self.edge.n_people
+        if ids.size and (ids.min() < 0 or ids.max() >= P):
+            raise ValueError(f"person ids {ids.min()}..{ids.max()} outside the edge nodes' {P} bodies")
+        here = np.zeros(P, bool)
+        here[ids] = True
+        pos, yaw, speed = np.zeros((P, 2)), np.zeros(P), np.zeros(P)
+        pos[ids], yaw[ids], speed[ids] = st[:, :2], st[:, 2], st[:, 3]
+        self.edge.walk(speed, dt)
+        if self.next_edge_capture > self.t + _STEP_EPS_S:
+            return
+        while self.next_edge_capture <= self.t + _STEP_EPS_S:
+            self.next_edge_capture += self.period_s
+        for _, ef in self.edge.capture(self.t, pos, yaw, speed, here):
+            self._send(NodeFrame.from_fields(ef, self.t, self.t + self.noise.proc_latency_s))
+
+    def _send(self, frame: NodeFrame) -> None:
+        """Put a captured frame on the simulated network: it arrives after the delay model's delay."""
+        d = max(0.0, self.delay_s + self.rng.normal(0.0, self.jitter_s)) if self.jitter_s > 0 else self.delay_s
+        self.pending.append(frame.with_times(arrival=frame.arrival + d))
+        self.frames_sent += 1
 
     def _update(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Feed what has arrived by now (in arrival order), tick the perception, read the planner's people."""

@@ -2,11 +2,13 @@
 the central layer's real perception loop (the tracker `sapcope central` runs)."""
 
 import numpy as np
+import pytest
 from scipy.optimize import linear_sum_assignment
 
 from bench.closed_loop import DEFAULT_SITE
 from central_layer.perception_node import PerceptionLoop
 from schemas.config import load_site
+from sim.edge_frames import EdgeNodes
 from sim.hallway import hallway_geometry
 from sim.node_detections import covered
 from sim.perceived_people import PerceivedPeople
@@ -15,16 +17,19 @@ from sim.scenarios import scenario
 DT = 0.02
 
 
-def _seen(delay_s: float, seed: int = 0):
+def _seen(delay_s: float, seed: int = 0, edge: bool = False):
     site = load_site(DEFAULT_SITE)
     sc = scenario("4p", seed)
     geom = hallway_geometry(site.hallway)
-    return (PerceivedPeople(sc.pedestrians(geom), PerceptionLoop(site, "delay_aware"), delay_s=delay_s,
-                            jitter_s=0.2 * delay_s, seed=seed + 1), sc.pedestrians(geom))
+    people = sc.pedestrians(geom)
+    nodes = EdgeNodes(site, people.ids.size, np.random.default_rng(seed + 2)) if edge else None
+    return (PerceivedPeople(people, PerceptionLoop(site, "delay_aware"), delay_s=delay_s,
+                            jitter_s=0.2 * delay_s, seed=seed + 1, edge=nodes), sc.pedestrians(geom))
 
 
-def test_tracks_follow_the_true_people_and_the_people_walk_as_without_perception():
-    seen, alone = _seen(0.1)
+@pytest.mark.parametrize("edge", [False, True], ids=["node-level detections", "edge pipeline"])
+def test_tracks_follow_the_true_people_and_the_people_walk_as_without_perception(edge):
+    seen, alone = _seen(0.1, edge=edge)
     errors, missed, spurious, n = [], 0, 0, 0
     for k in range(1, int(20.0 / DT) + 1):
         seen.step(DT)
