@@ -149,7 +149,8 @@ class Clusters:
 
 def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.ndarray, *, gate_chi2: float,
                  gate_m: float) -> Clusters:
-    """Group the detections of several nodes that are the same object (see `cluster_across_nodes`).
+    """Group the detections of several nodes that are the same object (each cluster holds at most one
+    detection per node: a node has already fused its own cameras).
 
     pos (n, 2), cov (n, 2, 2), cls (n,): every node's detections as rows, node k's are the rows
     offs[k]..offs[k+1]-1 (offs (K + 1,)). Node by node: Hungarian assignment of its detections to
@@ -190,42 +191,6 @@ def cluster_rows(pos: np.ndarray, cov: np.ndarray, cls: np.ndarray, offs: np.nda
         k += 1
     n_c = int(nc[0])
     return Clusters(cid, c_pos[:n_c], c_cov[:n_c], c_cls[:n_c])
-
-
-def cluster_across_nodes(
-    positions: list[np.ndarray],
-    covs: list[np.ndarray],
-    classes: list[np.ndarray],
-    *,
-    gate_chi2: float,
-    gate_m: float,
-) -> list[list[tuple[int, int]]]:
-    """Group detections of several nodes that are the same object.
-
-    positions[k] (N_k, 2), covs[k] (N_k, 2, 2), classes[k] (N_k,) of node k.
-    Returns clusters as lists of (node index k, detection index); each cluster
-    holds at most one detection per node (a node has already fused its own
-    cameras). Nodes are merged one at a time: Hungarian assignment of the
-    node's detections to the clusters so far, the cluster represented by the
-    information-weighted mean of its members, C = (sum C_i^-1)^-1,
-    p = C sum C_i^-1 p_i (`cluster_rows`).
-    """
-    sizes = [int(np.shape(p)[0]) for p in positions]
-    if not sum(sizes):
-        return []
-    offs = np.concatenate([[0], np.cumsum(sizes)])
-    cl = cluster_rows(
-        np.concatenate([np.asarray(p, float).reshape(-1, 2) for p in positions]),
-        np.concatenate([np.asarray(C, float).reshape(-1, 2, 2) for C in covs]),
-        np.concatenate([np.asarray(c).reshape(-1) for c in classes]),
-        offs, gate_chi2=gate_chi2, gate_m=gate_m,
-    )
-    clusters: list[list[tuple[int, int]]] = [[] for _ in range(cl.n)]
-    node = np.repeat(np.arange(len(sizes)), sizes)
-    for n, (c, k) in enumerate(zip(cl.cid.tolist(), node.tolist())):
-        clusters[c].append((k, n - int(offs[k])))
-    return clusters
-
 
 
 def _writeable(a: np.ndarray) -> np.ndarray:

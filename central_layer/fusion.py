@@ -9,7 +9,7 @@ Detections of the same object by several nodes (clustered by
   (`edge_node.pose.mle.refine_poses`), then position and yaw from the fused
   skeleton (`edge_node.pose.yaw.torso_yaw`). The LiDAR terms of several nodes
   for one joint all enter the solver (`lidar_person`); it sums their quadratic
-  forms, which is their exact merge (`combine_gaussians`: Lambda = sum_k
+  forms, which is their exact merge (`tests/reference/fusion_kernel_spec.combine_gaussians`: Lambda = sum_k
   Sigma_k^-1, mu = Lambda^-1 sum_k Sigma_k^-1 mu_k) up to a constant. The yaw is then fused with the nodes' own (temporally filtered) yaws
   (`FusionParams.yaw_with_nodes`).
 - people seen by one node, robots, and any person whose MLE did not converge:
@@ -87,39 +87,10 @@ class FusionParams:
         )
 
 
-def info_fuse(p: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Information-weighted fusion of K estimates p (K, 2), C (K, 2, 2) -> (2,), (2, 2)."""
-    info = np.linalg.inv(C)
-    Cf = np.linalg.inv(info.sum(axis=0))
-    return Cf @ np.einsum("kij,kj->i", info, p), Cf
-
-
 @lru_cache(maxsize=64)
 def _torso_maps(Q: int) -> np.ndarray:
     """`_YAW_MAP` for each of Q people (Q, 2, 51), the solver's cov_map (shared: only read)."""
     return np.repeat(_YAW_MAP[None], Q, 0)
-
-
-# Jitter added to each covariance before it is inverted (m^2): keeps a singular one invertible.
-_COV_JITTER_M2 = 1e-9
-
-
-def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
-    """Merge K Gaussian constraints per joint: mean (K, 17, 3), cov (K, 17, 3, 3), valid (K, 17).
-
-    Lambda = sum_k valid_k Sigma_k^-1, mu = Lambda^-1 sum_k valid_k Sigma_k^-1 mu_k.
-    Returns mean (17, 3), cov (17, 3, 3), valid (17,) (identity cov, zero mean where invalid).
-    """
-    eye = np.eye(3)
-    info = np.linalg.inv(cov + _COV_JITTER_M2 * eye) * valid[..., None, None]
-    L = info.sum(axis=0)
-    v = valid.any(axis=0)
-    L = np.where(v[:, None, None], L, eye)
-    Cm = np.linalg.inv(L)
-    mu = np.einsum("jab,jb->ja", Cm, np.einsum("kjab,kjb->ja", info, mean))
-    mu = np.where(v[:, None], mu, 0.0)
-    Cm = np.where(v[:, None, None], Cm, eye)
-    return mu, Cm, v
 
 
 @dataclass(frozen=True)
@@ -150,7 +121,7 @@ def multiview_refine(
     fused), joints (P, 17, 3) (their refined skeletons) and stature (P,). All views of the fused
     persons enter the solver as they are, and so do all their LiDAR constraint sets
     (`lidar_person`: the solver sums every set's quadratic form per joint, the exact merge of
-    `combine_gaussians` without forming it). The start is the members' refined skeletons
+    `combine_gaussians` of the spec without forming it). The start is the members' refined skeletons
     averaged joint by joint (a warm start next to the optimum), the bone lengths and their sds
     come from the members' mean stature (`fusion_kernel.member_means`, as
     `anthropometry.bone_lengths_from_stature` and `bone_sigma`). Position = hip midpoint, yaw and

@@ -79,7 +79,13 @@ def run(site, *, mode: str | None = None, duration_s: float | None = None, stop:
     signer = None
     if site.central.command_key is not None:
         signer = Signer.from_file(site.central.command_key)  # KeyFileError (a ValueError): one line in main()
-    warm_central()  # every compiled kernel loaded (or compiled) before the first frame, and before we are alive
+    # every compiled kernel loaded (or compiled) before the first frame, and before we are alive, with the
+    # site's tracker and planner settings; a planner the site cannot build is reported by _planner_or_none
+    try:
+        warm_central(site)
+    except Exception as exc:
+        log.warning("warm-up with the site's settings failed (%s): warming with the defaults", exc)
+        warm_central()
     freeze_startup_objects()
     loop = PerceptionLoop(site, mode)
     planner = _planner_or_none(site) if plan else None

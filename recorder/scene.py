@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from central_layer.planning.ps_field import PersonalSpaceField
 
 FRUSTUM_RANGE_M = 8.0

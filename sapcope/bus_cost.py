@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from recorder.replay import replay
 from sapcope.launcher import Launcher, ProcessSpec, cli, free_port
 from schemas import keys

@@ -234,7 +234,8 @@ def wrap_angle(a):
     function (`central_layer.tracking_kernel.wrap_angle`); numba resolves the `isinstance` at
     compile time. (An angle in range comes back only up to the rounding of pi - a, ~4e-16 rad.)
     Numba's on-disk cache of a kernel does not watch the files of the functions it compiles in:
-    after editing this one, delete `central_layer/__pycache__/*_kernel.*.nb[ic]` (the kernels'
+    after editing this one, delete `central_layer/__pycache__/*_kernel.*.nb[ic]` (and the deployed
+    `NUMBA_CACHE_DIR`, deploy/README.md) (the kernels'
     equivalence tests fail on a stale cache).
     """
     if not isinstance(a, float):

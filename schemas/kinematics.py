@@ -82,33 +82,6 @@ def step(x: np.ndarray, u: np.ndarray, l_f: float, l_r: float, t_s: float) -> np
     return x + t_s * np.stack([v_c * np.cos(th), v_c * np.sin(th), omega], -1)
 
 
-def linearise(x: np.ndarray, u: np.ndarray, l_f: float, l_r: float, t_s: float):
-    """Analytic Jacobians of ``step``: (x_next ``(..., 3)``, A ``(..., 3, 3)``, B ``(..., 3, 4)``).
-
-    x_{k+1} ~= x_next + A (x - x_bar) + B (u - u_bar) with
-    A = I + T [[0, 0, -v_c sin th], [0, 0, v_c cos th], [0, 0, 0]],
-    B = T [[cos th dv_c/du - v_c sin th dth/du], [sin th dv_c/du + v_c cos th dth/du], [domega/du]],
-    v_c = w sqrt(1 + g^2), th = psi + atan(g) + T omega / 2, g = tan(beta).
-    """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    L, v_f, v_r, cf, sf, cr, sr, g, sq, w, v_c, omega, th = _terms(x, u, l_f, l_r, t_s)
-    z = np.zeros_like(g)
-    # d/du of g, w, omega; u = [v_f, v_r, d_f, d_r]
-    dg = np.stack([z, z, l_r / (L * cf * cf), l_f / (L * cr * cr)], -1)
-    dw = np.stack([0.5 * cf, 0.5 * cr, -0.5 * v_f * sf, -0.5 * v_r * sr], -1)
-    dom = np.stack([sf / L, -sr / L, v_f * cf / L, -v_r * cr / L], -1)
-    dvc = sq[..., None] * dw + (w * g / sq)[..., None] * dg
-    dth = dg / (1.0 + g * g)[..., None] + 0.5 * t_s * dom
-    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
-    B = t_s * np.stack([c * dvc - (v_c[..., None] * s) * dth, s * dvc + (v_c[..., None] * c) * dth, dom], -2)
-    A = np.broadcast_to(np.eye(3), x.shape[:-1] + (3, 3)).copy()
-    A[..., 0, 2] = -t_s * v_c * np.sin(th)
-    A[..., 1, 2] = t_s * v_c * np.cos(th)
-    x_next = x + t_s * np.stack([v_c * np.cos(th), v_c * np.sin(th), omega], -1)
-    return x_next, A, B
-
-
 def rollout(x0: np.ndarray, u_seq: np.ndarray, l_f: float, l_r: float, t_s: float) -> np.ndarray:
     """States ``(N+1, 3)`` from ``x0 (3,)`` under inputs ``u_seq (N, 4)`` (repeated ``step``).
 

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from central_layer.association import associate, cluster_across_nodes, mahalanobis_cost
-from central_layer.fusion import combine_gaussians, info_fuse
+from central_layer.association import associate, mahalanobis_cost
+from tests.fusion_cases import cluster_across_nodes
+from tests.reference.fusion_kernel_spec import combine_gaussians, info_fuse
 
 
 def test_mahalanobis_cost_matches_direct_formula():

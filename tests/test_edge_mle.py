@@ -115,7 +115,7 @@ def test_elimination_structure_has_fill_only_where_needed():
 def test_lidar_sets_of_several_nodes_sum_like_their_merged_gaussian():
     """refine_poses with several LiDAR sets per person (lidar_person) minimises the same function
     (up to a constant) as with their exact merge (`combine_gaussians`)."""
-    from central_layer.fusion import combine_gaussians
+    from tests.reference.fusion_kernel_spec import combine_gaussians
 
     rng = np.random.default_rng(9)
     _, args = _instance(rng, n_views=2)

@@ -19,7 +19,7 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from central_layer import ekf, fusion_kernel, imm, tracking_kernel
-from central_layer.association import cluster_across_nodes, cluster_rows, gated_costs
+from central_layer.association import cluster_rows, gated_costs
 from central_layer.planning import qp_kernel, safety_kernel
 from central_layer.planning.mpc import HUMAN_ACTIVE_RANGE_M, INF
 from central_layer.planning.prediction import predict_cvtr
@@ -37,7 +37,7 @@ from schemas.config.safety import SafetyConfig
 from schemas.config.sensors import CameraConfig
 from schemas.geometry import footprint_border_points
 from schemas.skeleton import L_HIP, R_HIP
-from tests.fusion_cases import covs, crowded_scene, scene
+from tests.fusion_cases import cluster_across_nodes, covs, crowded_scene, scene
 from tests.pose_cases import instance, projection_cases
 from tests.reference import (
     backproject_spec,

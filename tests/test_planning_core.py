@@ -39,7 +39,7 @@ def test_paper_model_matches_rigid_body_velocity_without_slip():
 def test_jacobians_match_finite_differences():
     rng = np.random.default_rng(1)
     x, u = _random_states(rng, 40)
-    _, A, B = kin.linearise(x, u, L_F, L_R, 0.1)
+    _, A, B = qp_spec.linearise(x, u, L_F, L_R, 0.1)
     e = 1e-6
     for i in range(4):
         du = np.zeros(4)
@@ -56,7 +56,7 @@ def test_jacobians_match_finite_differences():
 def test_linearised_model_matches_nonlinear_for_small_steps():
     rng = np.random.default_rng(2)
     x, u = _random_states(rng, 50)
-    x_next, A, B = kin.linearise(x, u, L_F, L_R, 0.1)
+    x_next, A, B = qp_spec.linearise(x, u, L_F, L_R, 0.1)
     for scale in (1e-2, 1e-3):
         dx = rng.normal(0, scale, x.shape)
         du = rng.normal(0, scale, u.shape)

@@ -33,6 +33,7 @@ from sim.hallway import hallway_geometry
 from sim.ped_replay import PedestrianReplay, read_pedestrian_csv, tracks_window
 from sim.scenarios import scenario
 from sim.world_node import WorldModel
+from tests.reference import safety_kernel_spec as safety_spec
 from tests.safety_cases import safety_instance
 
 ROBOT = RobotConfig()
@@ -46,7 +47,7 @@ def test_braking_manoeuvre_follows_the_kinematic_model_and_stops_at_the_rate_lim
     f = _filter()
     pose = np.array([1.0, 2.0, 0.3])
     u = np.array([0.5, 0.45, 0.2, -0.1])
-    poses, v = f.braking_poses(pose, u, u[None])
+    poses, v = safety_spec.braking_poses(f, pose, u, u[None])
     n_hold = int(round(f.t_hold / f.cfg.check_dt_s))
     ref = kin.rollout(pose, np.repeat(u[None], n_hold, 0), ROBOT.l_f, ROBOT.l_r, f.cfg.check_dt_s)
     np.testing.assert_allclose(poses[0, : n_hold + 1], ref, atol=1e-6)        # held for T_s + reaction

@@ -10,7 +10,7 @@ import inspect
 import pytest
 
 # What in a test function's source means it drives a real system or real-time processes.
-SYSTEM_MARKS = ("LocalSystem(", '"demo"', "Launcher(", "bench.zenoh_memory")
+SYSTEM_MARKS = ("LocalSystem(", '"demo"', "Launcher(", "bench_zenoh_memory")
 
 
 def _exclusive(item: pytest.Item) -> bool | None:

@@ -4,7 +4,7 @@ Jacobians, the convexified human field J1 and the linearised human-clearance row
 The same mathematics as the numpy specification tests/reference/qp_kernel_spec.py, operation
 for operation, step by step:
 
-    linearised_rollout      `kinematics.rollout` + `kinematics.linearise` at the rolled-out states
+    linearised_rollout      `kinematics.rollout` + the analytic Jacobians of its step (`tests/reference/qp_kernel_spec.linearise`)
     field_gauss_newton      the Gauss-Newton convexified J1 of `PersonalSpaceField` / `SymmetricField`
                             on the footprint border points (humans far from the whole horizon skipped,
                             as `SocialMPC` does)

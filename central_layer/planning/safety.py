@@ -103,39 +103,6 @@ class BrakingSafetyFilter:
         vh = v0 + np.clip(vc - v0, -a * th, a * th)
         return np.where(tau <= th, v1, np.maximum(vh - a * (tau - th), 0.0))
 
-    def braking_poses(self, pose: np.ndarray, u_prev: np.ndarray, cands: np.ndarray):
-        """Poses ``(C, K+1, 3)`` and speeds ``(C, K+1)`` of the braking manoeuvres of ``cands (C, 4)``."""
-        pose = np.asarray(pose, float)
-        cands = np.asarray(cands, float).reshape(-1, 4)
-        v0 = float(np.max(np.abs(u_prev[:2])))
-        vc = np.max(np.abs(cands[:, :2]), axis=1)                            # (C,)
-        unit = cands.copy()
-        prev_dir = np.asarray(u_prev[:2], float) / max(v0, 1e-12)
-        small = vc < 1e-9
-        unit[:, :2] = np.where(small[:, None], prev_dir[None, :], cands[:, :2] / np.maximum(vc, 1e-12)[:, None])
-        d = kin.derivatives(np.zeros((len(cands), 3)), unit, self.robot.l_f, self.robot.l_r)   # (C,3) at psi=0
-        speed = np.hypot(d[:, 0], d[:, 1])
-        course = np.arctan2(d[:, 1], d[:, 0])
-        w = d[:, 2]
-        v = self.speed_profiles(v0, vc)                                       # (C,K+1)
-        sig = self._sigma(v)
-        # X = X0 + |v^| sigma cos(theta0 + w^ sigma / 2) sinc(w^ sigma / 2) (the arc's chord; = the module
-        # docstring's formula, finite at w^ = 0), Y likewise with sin
-        half = 0.5 * w[:, None] * sig
-        chord = speed[:, None] * sig * np.sinc(half / np.pi)
-        th = pose[2] + course[:, None] + half
-        out = np.empty(sig.shape + (3,))
-        out[..., 0] = pose[0] + chord * np.cos(th)
-        out[..., 1] = pose[1] + chord * np.sin(th)
-        out[..., 2] = pose[2] + 2.0 * half
-        return out, v
-
-    def _sigma(self, v: np.ndarray) -> np.ndarray:
-        """sigma(tau) = int_0^tau v (trapezoid on the grid) ``(C, K+1)``."""
-        sig = np.zeros_like(v)
-        np.cumsum(0.5 * self.cfg.check_dt_s * (v[:, 1:] + v[:, :-1]), axis=1, out=sig[:, 1:])
-        return sig
-
     def check(self, pose, u_prev, u, humans, pos_std=None) -> SafetyDecision:
         """Filter the command ``u (4,)`` given the pose ``(3,)``, the last input ``u_prev (4,)``, people
         ``humans (H, 5)`` [x, y, yaw, v, omega] and their position std ``pos_std (H,)`` [m] (0 if None)."""

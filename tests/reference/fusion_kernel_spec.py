@@ -218,3 +218,32 @@ def disjoint_track_pairs(x, P, pos, cov, cls, c: int, gate_chi2: float):
     d^2 <= gate_chi2 (`association.mahalanobis_cost` of the tracks' positions; no distance gate)."""
     d2, _ = mahalanobis_cost(x[:, :2], P[:, :2, :2], pos, cov)
     return disjoint_pairs((d2 <= gate_chi2) & (cls == c)[None, :])
+
+
+def info_fuse(p: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Information-weighted fusion of K estimates p (K, 2), C (K, 2, 2) -> (2,), (2, 2)."""
+    info = np.linalg.inv(C)
+    Cf = np.linalg.inv(info.sum(axis=0))
+    return Cf @ np.einsum("kij,kj->i", info, p), Cf
+
+
+# Jitter added to each covariance before it is inverted (m^2): keeps a singular one invertible.
+_COV_JITTER_M2 = 1e-9
+
+
+def combine_gaussians(mean: np.ndarray, cov: np.ndarray, valid: np.ndarray):
+    """Merge K Gaussian constraints per joint: mean (K, 17, 3), cov (K, 17, 3, 3), valid (K, 17).
+
+    Lambda = sum_k valid_k Sigma_k^-1, mu = Lambda^-1 sum_k valid_k Sigma_k^-1 mu_k.
+    Returns mean (17, 3), cov (17, 3, 3), valid (17,) (identity cov, zero mean where invalid).
+    """
+    eye = np.eye(3)
+    info = np.linalg.inv(cov + _COV_JITTER_M2 * eye) * valid[..., None, None]
+    L = info.sum(axis=0)
+    v = valid.any(axis=0)
+    L = np.where(v[:, None, None], L, eye)
+    Cm = np.linalg.inv(L)
+    mu = np.einsum("jab,jb->ja", Cm, np.einsum("kjab,kjb->ja", info, mean))
+    mu = np.where(v[:, None], mu, 0.0)
+    Cm = np.where(v[:, None, None], Cm, eye)
+    return mu, Cm, v
