@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -262,6 +263,9 @@ def _configure(args):
     bad = [x for x in inputs if x not in INPUTS]
     if bad or not inputs:
         raise _UsageError(f"--input {args.inputs!r}: choose one or more of {', '.join(INPUTS)}")
+    for flag, value in (("--delay-ms", args.delay_ms), ("--jitter-ms", args.jitter_ms)):
+        if value is not None and not (math.isfinite(value) and value >= 0.0):
+            raise _UsageError(f"{flag} {value!r}: a network delay is a finite number of ms >= 0")
     if any(x != "truth" for x in inputs) and args.pedestrians is not None:
         raise _UsageError("--input perceived/perceived_edge needs the built-in hallway's nodes: not with --pedestrians")
     overrides = ([f"mpc.v_ref={PAPER_V_REF_M_S}"] if args.protocol == "paper" else []) + list(args.overrides)

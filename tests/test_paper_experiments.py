@@ -271,3 +271,5 @@ def test_bench_planner_perceived_input_and_paper_protocol(tmp_path):
     csv = tmp_path / "c.csv"
     csv.write_text("t,id,x,y\n0,7,9,0.8\n8,7,1,0.8\n")
     assert main(["--input", "perceived", "--pedestrians", str(csv), "--json", str(js)]) == 2
+    for flag, value in (("--delay-ms", "-50"), ("--jitter-ms", "nan"), ("--delay-ms", "inf")):
+        assert main(["--input", "perceived_edge", flag, value, "--json", str(js)]) == 2, (flag, value)
