@@ -210,14 +210,3 @@ def tracks_window(tracks: dict[int, np.ndarray], t0: float, t1: float) -> dict[i
             w[:, 0] -= t0
             out[pid] = w
     return out
-
-
-def write_pedestrian_csv(path: str | Path, tracks: dict[int, np.ndarray]) -> None:
-    """Write ``{id: (T, 3) [t, x, y]}`` as the CSV ``t,id,x,y`` (rows sorted by t, id)."""
-    rows = sorted((float(r[0]), int(pid), float(r[1]), float(r[2])) for pid, tr in tracks.items() for r in tr)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        fh.write("t,id,x,y\n")
-        for t, pid, x, y in rows:
-            fh.write(f"{t:.4f},{pid},{x:.4f},{y:.4f}\n")

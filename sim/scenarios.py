@@ -60,10 +60,6 @@ class Scenario:
         return PedestrianSim(self.starts, self.routes, self.speeds, self.start_times, hallway, params, seed=self.seed)
 
 
-def scenario_names() -> tuple[str, ...]:
-    return tuple(_COUNT)
-
-
 def scenario(name: str, seed: int = 0) -> Scenario:
     """Built-in scenario ``"2p"|"4p"|"6p"`` with seeded per-run variation."""
     if name not in _COUNT:
